@@ -1,0 +1,1 @@
+"""estimator: online refinement of the gyro calibration (augmented-state EKF) and the batch smoother."""

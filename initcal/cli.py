@@ -1,0 +1,62 @@
+"""The ``gyrocal`` command.
+
+Exit statuses (a public contract): 0 success; 2 unusable input (the message names the row or column and the
+problem); 3 the motion does not determine the calibration (the message says which parameters and why);
+1 anything else (a bug: please report it).  Nothing is written when a command fails.
+
+Each sub-command lives in the module that owns its job and exposes ``add_arguments(parser)`` and
+``run(args) -> int``; :data:`COMMANDS` lists them so that a sub-command's heavy imports happen only when it
+runs.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import InputError, UnobservableError
+
+#: sub-command -> (module, one-line help)
+COMMANDS = {
+    "calibrate": ("initcal.commands.calibrate", "batch gyro calibration of a calibration-session log"),
+    "demo": ("initcal.commands.demo", "simulate a 24-rotation session, calibrate it both ways, compare"),
+}
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(prog="gyrocal", description="Field calibration of a MEMS gyroscope.")
+    parser.add_argument("--version", action="version", version=f"gyrocal {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        mod = importlib.import_module(module)
+        mod.add_arguments(p)
+        p.set_defaults(_module=mod)
+    return parser
+
+
+def _version():
+    from . import __version__
+
+    return __version__
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._module.run(args) or 0)
+    except InputError as exc:
+        print(f"gyrocal: error: {exc}", file=sys.stderr)
+        return 2
+    except UnobservableError as exc:
+        print(f"gyrocal: cannot calibrate: {exc}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        print("gyrocal: interrupted; nothing was written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,33 @@
+"""Options shared by the sub-commands that read a log."""
+from __future__ import annotations
+
+from ..errors import InputError
+
+
+def add_log_options(p):
+    """LOG reading options: column mapping and units."""
+    p.add_argument("--columns", default="",
+                   help="map our column names to the file's: 't=Time (s),gx=Gyro X,...' (default: the names as is)")
+    p.add_argument("--gyro-unit", default="rad/s", choices=["rad/s", "deg/s", "counts"],
+                   help="unit of the gyro columns (default rad/s)")
+    p.add_argument("--acc-unit", default="m/s^2", choices=["m/s^2", "g"],
+                   help="unit of the accelerometer columns (default m/s^2)")
+    p.add_argument("--time-unit", default="s", choices=["s", "ms", "us", "ns"], help="unit of t (default s)")
+
+
+def parse_columns(text):
+    """'t=Time (s),gx=Gyro X' -> {'t': 'Time (s)', 'gx': 'Gyro X'}."""
+    out = {}
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        if "=" not in part:
+            raise InputError(f"--columns: {part!r} is not of the form name=column")
+        k, v = part.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def read_log(args):
+    """Read args.log with the shared options."""
+    from ..csvlog import read_csv
+
+    return read_csv(args.log, parse_columns(args.columns), args.gyro_unit, args.acc_unit, args.time_unit)

@@ -1,0 +1,120 @@
+"""Reading and writing the gyrocal CSV log.
+
+The pinned format: a header row ``t,gx,gy,gz,ax,ay,az`` and optionally ``mx,my,mz``; t in s, gyro raw in
+rad/s, accelerometer in m/s^2, magnetometer in any unit.  Other column names map onto these through
+``columns`` (``{"t": "Time (s)", "gx": "Gyroscope X (deg/s)", ...}``) and other units through ``gyro_unit``
+("rad/s", "deg/s" or "counts" kept as is), ``acc_unit`` ("m/s^2" or "g") and ``time_unit`` ("s", "ms", "us").
+"""
+from __future__ import annotations
+
+import csv
+import io
+import os
+
+import numpy as np
+
+from .errors import InputError
+from .imulog import ImuLog
+from .units import DEG, G
+
+REQUIRED = ("t", "gx", "gy", "gz", "ax", "ay", "az")
+MAG = ("mx", "my", "mz")
+GYRO_UNITS = {"rad/s": 1.0, "deg/s": DEG, "counts": 1.0}
+ACC_UNITS = {"m/s^2": 1.0, "m/s2": 1.0, "g": G}
+TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
+
+
+def read_csv(path, columns=None, gyro_unit="rad/s", acc_unit="m/s^2", time_unit="s", delimiter=None):
+    """Read a CSV log into an :class:`ImuLog` (gyro in rad/s unless ``gyro_unit="counts"``).
+
+    Raises :class:`InputError` naming the file, row (1-based, header = row 1) and column of the first problem:
+    empty file, missing header or columns, a non-numeric cell, NaN/inf, bad time stamps (see
+    :meth:`ImuLog.validate`).  The file is only read.
+    """
+    name = os.fspath(path)
+    for label, unit, table in (("gyro", gyro_unit, GYRO_UNITS), ("acc", acc_unit, ACC_UNITS), ("time", time_unit, TIME_UNITS)):
+        if unit not in table:
+            raise InputError(f"unknown {label} unit {unit!r}; use one of {', '.join(table)}")
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read()
+    except OSError as exc:
+        raise InputError(f"{name}: cannot read: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise InputError(f"{name}: not a text CSV file (it is not UTF-8)") from None
+    if not text.strip():
+        raise InputError(f"{name}: the file is empty")
+    if "\x00" in text:
+        raise InputError(f"{name}: not a text CSV file (it contains NUL bytes)")
+    if delimiter is None:
+        first = text.split("\n", 1)[0]
+        delimiter = max([",", ";", "\t"], key=first.count) if any(d in first for d in ",;\t") else ","
+    reader = csv.reader(io.StringIO(text), delimiter=delimiter)
+    try:
+        rows = list(reader)
+    except csv.Error as exc:
+        raise InputError(f"{name}: not a readable CSV file: {exc}") from None
+    header = [h.strip() for h in rows[0]]
+    data = [r for r in rows[1:] if any(c.strip() for c in r)]
+    mapping = {k: k for k in REQUIRED + MAG}
+    mapping.update(columns or {})
+    missing = [mapping[k] for k in REQUIRED if mapping[k] not in header]
+    if missing:
+        raise InputError(
+            f"{name}: missing column(s) {', '.join(repr(m) for m in missing)}; the header has "
+            f"{', '.join(repr(h) for h in header[:12])}; map names with --columns (e.g. t='Time (s)')"
+        )
+    if not data:
+        raise InputError(f"{name}: header only, no data rows")
+    use_mag = all(mapping[k] in header for k in MAG)
+    wanted = list(REQUIRED) + (list(MAG) if use_mag else [])
+    idx = {k: header.index(mapping[k]) for k in wanted}
+    arr = np.empty((len(data), len(wanted)))
+    for i, row in enumerate(data):
+        for j, k in enumerate(wanted):
+            col = idx[k]
+            cell = row[col].strip() if col < len(row) else ""
+            try:
+                arr[i, j] = float(cell)
+            except ValueError:
+                what = "is empty" if cell == "" else f"{cell[:20]!r} is not a number"
+                raise InputError(f"{name}: row {i + 2}, column {mapping[k]!r}: {what}") from None
+    t = arr[:, 0] * TIME_UNITS[time_unit]
+    gyro = arr[:, 1:4] * GYRO_UNITS[gyro_unit]
+    acc = arr[:, 4:7] * ACC_UNITS[acc_unit]
+    mag = arr[:, 7:10] if use_mag else None
+    log = ImuLog(t, gyro, acc, mag, units={"gyro": "counts" if gyro_unit == "counts" else "rad/s",
+                                           "acc": "m/s^2", "mag": "as given"},
+                 meta={"source": name, "format": "csv"})
+    # validation reports data rows; shift by one for the header row
+    try:
+        log.meta["validation"] = log.validate(source=name)
+    except InputError as exc:
+        raise InputError(_shift_rows(str(exc))) from None
+    return log
+
+
+def _shift_rows(msg):
+    """ImuLog.validate counts data rows from 1; in the file the header is row 1."""
+    import re
+
+    return re.sub(r"row (\d+)", lambda m: f"row {int(m.group(1)) + 1}", msg, count=1)
+
+
+def write_csv(log: ImuLog, path_or_buffer):
+    """Write ``log`` in the pinned format (t, gyro in its unit, acc in m/s^2, mag if present)."""
+    cols = list(REQUIRED) + (list(MAG) if log.mag is not None else [])
+    parts = [log.t[:, None], log.gyro, log.acc] + ([log.mag] if log.mag is not None else [])
+    data = np.hstack(parts)
+    buf = io.StringIO()
+    buf.write(",".join(cols) + "\n")
+    np.savetxt(buf, data, delimiter=",", fmt="%.10g")
+    text = buf.getvalue()
+    if hasattr(path_or_buffer, "write"):
+        path_or_buffer.write(text)
+    else:
+        from .atomic import write_text
+
+        write_text(path_or_buffer, text)

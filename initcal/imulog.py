@@ -1,0 +1,108 @@
+"""`ImuLog`: the in-memory form of every IMU recording gyrocal reads, simulates or writes.
+
+Frames and units (the same for every reader and the simulator):
+
+* time ``t`` in seconds, strictly increasing (not necessarily uniform: the real dt is used everywhere);
+* ``gyro``: raw gyro output, body (sensor) frame, in ``units["gyro"]`` (rad/s unless the log says otherwise);
+* ``acc``: accelerometer specific force, body frame, m/s^2 (at rest it points *up*, magnitude ~9.81);
+* ``mag``: magnetometer, body frame, any unit (``units["mag"]``), or ``None``;
+* ``truth``: optional dict of ground truth arrays, e.g. ``"quat"`` (N, 4) body->NED, scalar first;
+  ``"omega"`` (N, 3) true rate in rad/s.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+
+
+@dataclass
+class ImuLog:
+    t: np.ndarray
+    gyro: np.ndarray
+    acc: np.ndarray
+    mag: np.ndarray | None = None
+    units: dict[str, str] = field(default_factory=lambda: {"gyro": "rad/s", "acc": "m/s^2", "mag": "arb"})
+    truth: dict[str, np.ndarray] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.t = np.asarray(self.t, dtype=float)
+        self.gyro = np.asarray(self.gyro, dtype=float)
+        self.acc = np.asarray(self.acc, dtype=float)
+        if self.mag is not None:
+            self.mag = np.asarray(self.mag, dtype=float)
+
+    def __len__(self):
+        return len(self.t)
+
+    @property
+    def has_mag(self):
+        return self.mag is not None
+
+    @property
+    def duration(self):
+        """Length of the log in seconds."""
+        return float(self.t[-1] - self.t[0]) if len(self.t) > 1 else 0.0
+
+    @property
+    def rate(self):
+        """Median sampling rate in Hz."""
+        return float(1.0 / np.median(np.diff(self.t)))
+
+    def slice(self, start, stop):
+        """The samples ``start:stop`` (indices) as a new log (arrays are views)."""
+        sl = slice(start, stop)
+        return ImuLog(
+            self.t[sl], self.gyro[sl], self.acc[sl], None if self.mag is None else self.mag[sl],
+            dict(self.units), {k: v[sl] for k, v in self.truth.items()}, dict(self.meta),
+        )
+
+    def validate(self, max_gap=None, source="log"):
+        """Check shapes, finiteness and time stamps; raise :class:`InputError` naming the first problem.
+
+        ``max_gap`` (s): a step in ``t`` longer than this is an error (default: 20 median steps and at least
+        0.5 s).  Returns a dict of findings that are not errors (``"gaps"``: list of (row, dt) of steps longer
+        than 1.5 median steps).  Row numbers in messages are 1-based data rows (header excluded).
+        """
+        n = len(self.t)
+        if n == 0:
+            raise InputError(f"{source}: no data rows")
+        if n < 10:
+            raise InputError(f"{source}: only {n} data rows; a calibration needs a recording of many samples")
+        for name in ("gyro", "acc", "mag"):
+            arr = getattr(self, name)
+            if arr is None:
+                continue
+            if arr.shape != (n, 3):
+                raise InputError(f"{source}: {name} has shape {arr.shape}, expected ({n}, 3)")
+        for name in ("t", "gyro", "acc", "mag"):
+            arr = getattr(self, name)
+            if arr is None:
+                continue
+            bad = ~np.isfinite(arr)
+            if bad.any():
+                row = int(np.argwhere(bad.reshape(n, -1).any(axis=1))[0, 0])
+                raise InputError(f"{source}: row {row + 1}: {name} is not finite (NaN or inf)")
+        dt = np.diff(self.t)
+        if np.any(dt == 0):
+            row = int(np.argmax(dt == 0)) + 1
+            raise InputError(f"{source}: row {row + 1}: duplicate time stamp t={self.t[row]:.6f} s")
+        if np.any(dt < 0):
+            row = int(np.argmax(dt < 0)) + 1
+            raise InputError(
+                f"{source}: row {row + 1}: time goes backwards (t={self.t[row]:.6f} s after {self.t[row - 1]:.6f} s)"
+            )
+        med = float(np.median(dt))
+        limit = max(20 * med, 0.5) if max_gap is None else float(max_gap)
+        if np.any(dt > limit):
+            row = int(np.argmax(dt > limit)) + 1
+            raise InputError(
+                f"{source}: row {row + 1}: gap of {dt[row - 1]:.3f} s in the time stamps "
+                f"(limit {limit:.3f} s); split the log or pass a larger --max-gap"
+            )
+        gaps = [(int(i) + 2, float(dt[i])) for i in np.flatnonzero(dt > 1.5 * med)]
+        return {"gaps": gaps, "median_dt": med}

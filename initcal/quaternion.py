@@ -1,0 +1,131 @@
+"""Hand-written quaternion algebra for the hot loops (vectorised over a leading axis).
+
+Convention: Hamilton product, scalar first ``q = (w, x, y, z)``.  A quaternion ``q`` "body->NED" rotates body
+vectors into the world frame: ``v_ned = R(q) @ v_body``.  Integration of a body rate: ``q_dot = 0.5 q ⊗ (0, omega)``.
+
+At the edges (user input and output, tests) use :class:`scipy.spatial.transform.Rotation` with
+``scalar_first=True``; :func:`to_rotation` and :func:`from_rotation` convert.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def multiply(p, q):
+    """Hamilton product ``p ⊗ q`` for arrays of shape (..., 4)."""
+    p = np.asarray(p, dtype=float)
+    q = np.asarray(q, dtype=float)
+    pw, px, py, pz = np.moveaxis(p, -1, 0)
+    qw, qx, qy, qz = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+        ],
+        axis=-1,
+    )
+
+
+def conjugate(q):
+    """Conjugate (= inverse for unit quaternions), shape (..., 4)."""
+    q = np.asarray(q, dtype=float)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def from_rotvec(v):
+    """Unit quaternion of the rotation vector ``v`` (rad), shape (..., 3) -> (..., 4); exact, stable near 0."""
+    v = np.asarray(v, dtype=float)
+    angle = np.linalg.norm(v, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    # sin(x/2)/x expanded near 0 so that tiny rotations keep full precision
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(angle > 1e-8, np.sin(half) / np.where(angle > 0, angle, 1.0), 0.5 - angle**2 / 48.0)
+    return np.concatenate([np.cos(half), k * v], axis=-1)
+
+
+def to_rotvec(q):
+    """Rotation vector (rad) of unit quaternions (..., 4) -> (..., 3), angle in [0, pi]."""
+    q = np.asarray(q, dtype=float)
+    q = np.where(q[..., :1] < 0, -q, q)
+    vn = np.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(vn, q[..., :1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(vn > 1e-12, angle / np.where(vn > 0, vn, 1.0), 2.0)
+    return k * q[..., 1:]
+
+
+def to_matrix(q):
+    """Rotation matrices (..., 3, 3) of unit quaternions (..., 4); ``R @ v_body = v_world``."""
+    q = np.asarray(q, dtype=float)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
+def rotate(q, v):
+    """``R(q) @ v`` (body -> world), broadcasting (..., 4) with (..., 3)."""
+    return np.einsum("...ij,...j->...i", to_matrix(q), v)
+
+
+def rotate_inverse(q, v):
+    """``R(q).T @ v`` (world -> body), broadcasting (..., 4) with (..., 3)."""
+    return np.einsum("...ji,...j->...i", to_matrix(q), v)
+
+
+def normalize(q):
+    """Unit-norm quaternions with non-negative scalar part."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., :1] < 0, -q, q)
+
+
+def integrate(q0, omega, dt):
+    """Propagate ``q0`` through body rates ``omega`` (N, 3) rad/s held over steps ``dt`` (N,) or scalar.
+
+    Each step is the exact rotation ``exp(omega dt)`` (zero-order hold); returns (N + 1, 4) including ``q0``.
+    """
+    omega = np.asarray(omega, dtype=float)
+    dt = np.broadcast_to(np.asarray(dt, dtype=float), (len(omega),))
+    steps = from_rotvec(omega * dt[:, None])
+    out = np.empty((len(omega) + 1, 4))
+    out[0] = q0
+    q = np.asarray(q0, dtype=float)
+    for k in range(len(omega)):
+        q = multiply(q, steps[k])
+        out[k + 1] = q
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def angle_between(q1, q2):
+    """Rotation angle (rad) of ``q1 ⊗ q2*`` (the world-frame error of q1 against q2), shape (...)."""
+    e = multiply(q1, conjugate(q2))
+    return 2.0 * np.arccos(np.clip(np.abs(e[..., 0]), 0.0, 1.0))
+
+
+def to_rotation(q):
+    """scipy Rotation from scalar-first quaternions."""
+    return Rotation.from_quat(np.asarray(q, dtype=float), scalar_first=True)
+
+
+def from_rotation(rot):
+    """Scalar-first quaternions (non-negative w) of a scipy Rotation."""
+    return normalize(rot.as_quat(scalar_first=True))
+
+
+def skew(v):
+    """Cross-product matrices ``[v]x`` (..., 3, 3) so that ``[v]x @ u = v x u``."""
+    v = np.asarray(v, dtype=float)
+    z = np.zeros(v.shape[:-1])
+    x, y, w = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack(
+        [np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], axis=-2
+    )

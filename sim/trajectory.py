@@ -1,0 +1,67 @@
+"""Ground-truth trajectories: attitude, body rate and linear acceleration sampled in time.
+
+Frames: world = NED (x north, y east, z down); body = sensor frame.  ``quat`` is body->NED, scalar first.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from initcal import quaternion as qt
+from initcal.units import G
+
+#: Gravity vector in NED (points down), m/s^2.
+GRAVITY_NED = np.array([0.0, 0.0, G])
+
+
+@dataclass
+class Segment:
+    """A labelled span of samples ``[start, stop]`` (both inclusive).
+
+    ``kind`` is ``"rest"`` or ``"rotation"``; for rotations ``axis`` is the body-frame unit axis and ``angle``
+    the signed angle in rad (about a fixed body axis for the protocol rotations, ``None`` otherwise).
+    """
+
+    kind: str
+    start: int
+    stop: int
+    axis: np.ndarray | None = None
+    angle: float | None = None
+    label: str = ""
+
+
+@dataclass
+class Trajectory:
+    """Sampled ground truth.
+
+    t (N,) s; quat (N, 4) body->NED scalar first; omega (N, 3) body rate, rad/s;
+    lin_acc (N, 3) kinematic acceleration of the sensor in NED, m/s^2 (zero for a sensor rotating about its
+    own origin); segments: the protocol's rest windows and rotations (empty for free flights).
+    """
+
+    t: np.ndarray
+    quat: np.ndarray
+    omega: np.ndarray
+    lin_acc: np.ndarray
+    segments: list[Segment] = field(default_factory=list)
+
+    @property
+    def rests(self):
+        return [s for s in self.segments if s.kind == "rest"]
+
+    @property
+    def rotations(self):
+        return [s for s in self.segments if s.kind == "rotation"]
+
+
+def right_jacobian(phi):
+    """Right Jacobian of SO(3) at rotation vectors ``phi`` (..., 3): body rate = J_r(phi) @ phi_dot."""
+    phi = np.asarray(phi, dtype=float)
+    a = np.linalg.norm(phi, axis=-1)[..., None, None]
+    K = qt.skew(phi)
+    small = a < 1e-6
+    a_safe = np.where(small, 1.0, a)
+    c1 = np.where(small, 0.5, (1 - np.cos(a_safe)) / a_safe**2)
+    c2 = np.where(small, 1.0 / 6.0, (a_safe - np.sin(a_safe)) / a_safe**3)
+    return np.eye(3) - c1 * K + c2 * (K @ K)
