@@ -15,7 +15,7 @@ class NoiseConfig:
 
     gyro_noise: gyro white noise density, rad/s/sqrt(Hz) (angle random walk);
     matrix_rw: random-walk density of each entry of D, 1/sqrt(s) (0: D constant);
-    bias_rw: random-walk density of b, (output unit)/s/sqrt(Hz)... i.e. output unit/sqrt(s);
+    bias_rw: random-walk density of b, output unit/sqrt(s);
     acc_noise: accelerometer white noise std per sample, m/s^2 (used for the gravity-direction update);
     acc_gate: accept an accelerometer update only when | |a| - g | < acc_gate, m/s^2;
     mag_noise: magnetometer white noise std per sample, in the magnetometer's unit;
