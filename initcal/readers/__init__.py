@@ -1,0 +1,153 @@
+"""One entry point for every log format gyrocal reads: :func:`read_log`.
+
+The format comes from ``format=`` or, when it is None, from the file: the extension first, then the header
+or the first bytes.  Every reader returns an :class:`~initcal.imulog.ImuLog` (t in s; gyro body frame in
+rad/s, or raw counts with ``units["gyro"] == "counts"``; acc in m/s^2; mag in the unit named in
+``units["mag"]``) and then :func:`initcal.readers.units.check` looks at it: implausible units and irregular
+sampling become warnings (``log.meta["warnings"]``, also issued through :mod:`warnings`).
+
+======== ============================== ===================================================================
+format   files                          reader
+======== ============================== ===================================================================
+csv      ``*.csv`` with any header      :func:`initcal.csvlog.read_csv` (``columns``, ``gyro_unit``, ...)
+fusion   x-io Fusion ``sensor_data.csv`` csv with :data:`FUSION_COLUMNS`, gyro deg/s, acc g, mag uT
+ulog     PX4 ``*.ulg``                  :func:`initcal.readers.ulog.read_ulog`
+broad    BROAD ``*.hdf5`` / ``*.h5``    :func:`initcal.readers.broad.read_broad` (alias ``hdf5``)
+npz      ``*.npz`` arrays (VQF data)    :func:`initcal.readers.npz.read_npz` (alias ``vqf``)
+imu_tk   imu_tk ``*.txt`` pair          ``initcal.readers.imu_tk`` (when installed)
+imucal   imucal / Ferraris ``*.csv``    ``initcal.readers.imucal`` (when installed)
+======== ============================== ===================================================================
+"""
+from __future__ import annotations
+
+import importlib
+import inspect
+import os
+
+from ..errors import InputError
+from .units import UnitWarning
+
+#: Column mapping of the x-io Fusion example file (``Examples/Python/sensor_data.csv``).
+FUSION_COLUMNS = {
+    "t": "Time (s)",
+    **{f"g{a}": f"Gyroscope {a.upper()} (deg/s)" for a in "xyz"},
+    **{f"a{a}": f"Accelerometer {a.upper()} (g)" for a in "xyz"},
+    **{f"m{a}": f"Magnetometer {a.upper()} (uT)" for a in "xyz"},
+}
+
+FORMATS = ("csv", "fusion", "ulog", "broad", "npz", "imu_tk", "imucal")
+ALIASES = {"hdf5": "broad", "h5": "broad", "vqf": "npz", "px4": "ulog", "ulg": "ulog", "imu-tk": "imu_tk",
+           "ferraris": "imucal"}
+_EXTENSIONS = {".ulg": "ulog", ".hdf5": "broad", ".h5": "broad", ".npz": "npz", ".txt": "imu_tk"}
+_MAGIC = ((b"ULog", "ulog"), (b"\x89HDF", "broad"), (b"PK\x03\x04", "npz"))
+
+
+def detect_format(path):
+    """The format name of ``path`` from its extension, then its first line or bytes (``"csv"`` by default)."""
+    ext = os.path.splitext(os.fspath(path))[1].lower()
+    if ext in _EXTENSIONS:
+        return _EXTENSIONS[ext]
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4096)
+    except OSError as exc:
+        raise InputError(f"{os.fspath(path)}: cannot read: {exc.strerror or exc}") from None
+    for magic, fmt in _MAGIC:
+        if head.startswith(magic):
+            return fmt
+    first = head.decode("utf-8-sig", "replace").split("\n", 1)[0].strip()
+    if "Gyroscope X (deg/s)" in first and "Time (s)" in first:
+        return "fusion"
+    cells = [c.strip() for c in first.split(",")]
+    if cells[:2] in (["n_samples", "gyr_x"], ["part", "samples"]) or ("gyr_x" in cells and "acc_x" in cells):
+        return "imucal"
+    if first and all(_is_number(c) for c in first.split()) and len(first.split()) == 4:
+        return "imu_tk"
+    return "csv"
+
+
+def _is_number(text):
+    try:
+        float(text)
+        return True
+    except ValueError:
+        return False
+
+
+def _optional_reader(module, names):
+    """A reader function from an optional module of this package (imu_tk, imucal), or InputError."""
+    try:
+        mod = importlib.import_module(f"{__name__}.{module}")
+    except ImportError:
+        raise InputError(f"the {module} reader is not available in this installation") from None
+    for n in names:
+        fn = getattr(mod, n, None)
+        if callable(fn):
+            return fn
+    raise InputError(f"initcal.readers.{module} has no reader function ({' or '.join(names)})")
+
+
+def _read_fusion(path, **options):
+    from ..csvlog import read_csv
+
+    opts = {"columns": FUSION_COLUMNS, "gyro_unit": "deg/s", "acc_unit": "g"}
+    opts.update(options)
+    log = read_csv(path, **opts)
+    log.units["mag"] = "uT"
+    log.meta["format"] = "fusion"
+    return log
+
+
+def _reader(fmt):
+    if fmt == "csv":
+        from ..csvlog import read_csv
+
+        return read_csv
+    if fmt == "fusion":
+        return _read_fusion
+    if fmt == "ulog":
+        from .ulog import read_ulog
+
+        return read_ulog
+    if fmt == "broad":
+        from .broad import read_broad
+
+        return read_broad
+    if fmt == "npz":
+        from .npz import read_npz
+
+        return read_npz
+    if fmt == "imu_tk":
+        return _optional_reader("imu_tk", ("read_imu_tk", "read"))
+    if fmt == "imucal":
+        return _optional_reader("imucal", ("read_imucal", "read"))
+    raise InputError(f"unknown log format {fmt!r}; use one of {', '.join(FORMATS)} (or {', '.join(ALIASES)})")
+
+
+def read_log(path, format=None, check=True, **options):
+    """Read a log of any supported format into an :class:`~initcal.imulog.ImuLog`.
+
+    ``format``: one of :data:`FORMATS` (or an alias in :data:`ALIASES`); None detects it (:func:`detect_format`).
+    ``options`` go to the format's reader (for csv: ``columns``, ``gyro_unit``, ``acc_unit``, ``time_unit``,
+    ``delimiter``); an option the reader does not take is an :class:`InputError` naming it.
+    ``check``: run the unit and timing plausibility checks (:mod:`initcal.readers.units`), which add
+    ``log.meta["warnings"]`` and ``log.meta["timing"]`` and issue each warning.
+    """
+    fmt = detect_format(path) if format is None else ALIASES.get(format.lower(), format.lower())
+    reader = _reader(fmt)
+    params = inspect.signature(reader).parameters
+    if not any(p.kind == p.VAR_KEYWORD for p in params.values()):
+        extra = [k for k in options if k not in params]
+        if extra:
+            raise InputError(f"option(s) {', '.join(extra)} do not apply to the {fmt} format")
+    log = reader(path, **options)
+    log.meta.setdefault("format", fmt)
+    log.meta.setdefault("source", os.fspath(path))
+    if check:
+        from .units import check as _check
+
+        _check(log)
+    return log
+
+
+__all__ = ["read_log", "detect_format", "FORMATS", "ALIASES", "FUSION_COLUMNS", "UnitWarning"]
