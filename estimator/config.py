@@ -21,7 +21,10 @@ class NoiseConfig:
     mag_noise: magnetometer white noise std per sample, in the magnetometer's unit;
     mag_gate_rel: accept a magnetometer update only when | |m| - |m_ref| | < mag_gate_rel * |m_ref|;
     chi2_gate: innovation chi-square gate probability (e.g. 0.999) applied to both updates;
-    gravity: |g|, m/s^2.
+    gravity: |g|, m/s^2;
+    acc_huber: pseudo-Huber threshold of the smoother's accelerometer residuals, in standard deviations
+    (linear acceleration beyond it has bounded influence);
+    mag_huber: the same for the magnetometer residuals (magnetic disturbances).
     """
 
     gyro_noise: float = 5e-4
@@ -33,3 +36,5 @@ class NoiseConfig:
     mag_gate_rel: float = 0.15
     chi2_gate: float = 0.999
     gravity: float = 9.80665
+    acc_huber: float = 3.0
+    mag_huber: float = 3.0
