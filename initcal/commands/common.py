@@ -5,7 +5,9 @@ from ..errors import InputError
 
 
 def add_log_options(p):
-    """LOG reading options: column mapping and units."""
+    """LOG reading options: format, column mapping and units."""
+    p.add_argument("--format", default=None, metavar="FORMAT",
+                   help="csv, fusion, ulog, broad (hdf5), npz, imu_tk or imucal (default: from the file)")
     p.add_argument("--columns", default="",
                    help="map our column names to the file's: 't=Time (s),gx=Gyro X,...' (default: the names as is)")
     p.add_argument("--gyro-unit", default="rad/s", choices=["rad/s", "deg/s", "counts"],
@@ -27,7 +29,21 @@ def parse_columns(text):
 
 
 def read_log(args):
-    """Read args.log with the shared options."""
-    from ..csvlog import read_csv
+    """Read args.log with the shared options through :func:`initcal.readers.read_log` (format from --format or
+    from the file); the readers' unit and timing warnings are printed to stderr unless --quiet."""
+    import sys
+    import warnings
 
-    return read_csv(args.log, parse_columns(args.columns), args.gyro_unit, args.acc_unit, args.time_unit)
+    from ..readers import read_log as read_any
+
+    options = {"columns": parse_columns(args.columns)} if args.columns else {}
+    for name, default in (("gyro_unit", "rad/s"), ("acc_unit", "m/s^2"), ("time_unit", "s"), ("max_gap", None)):
+        if getattr(args, name, default) != default:
+            options[name] = getattr(args, name)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        log = read_any(args.log, getattr(args, "format", None), **options)
+    if not getattr(args, "quiet", False):
+        for w in log.meta.get("warnings", []):
+            print(f"gyrocal: warning: {w}", file=sys.stderr)
+    return log
