@@ -19,6 +19,8 @@ def add_arguments(p):
     p.add_argument("--max-matrix-std", type=float, default=0.02,
                    help="refuse when a matrix entry's 1-sigma exceeds this (relative, default 0.02)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    p.add_argument("--plots", metavar="DIR", default=None,
+                   help="also write figures to DIR: segmentation, gravity prediction before/after, attitude")
     add_log_options(p)
 
 
@@ -47,6 +49,12 @@ def run(args):
     if not args.quiet:
         print(summary(cal))
         print(f"wrote {args.out}")
+    if args.plots:
+        from .report import write_figures
+
+        figs = write_figures(log, args.plots, seg=seg, cal=cal, nominal_scale=nominal)
+        if not args.quiet:
+            print(f"wrote {args.plots}/: " + ", ".join(os.path.basename(f) for f in figs))
     return 0
 
 
