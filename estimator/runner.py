@@ -1,0 +1,335 @@
+r"""Batch runners of :class:`estimator.ekf.GyroCalEKF` over a whole log, and their result.
+
+Two paths compute the same numbers (tested to agree to rounding):
+
+* :func:`run_reference` calls :meth:`GyroCalEKF.step` per sample: 15x15 matrices, filterpy style.
+* :func:`run_fast` processes one update interval (``n = update_every`` samples) at a time.  Within an
+  interval (D, b) are fixed, so the nominal rates ``omega_k = M (u_k - b)``, their rotations
+  ``exp(omega_k dt_k)`` and the attitudes (a prefix product, log2(n) vectorised quaternion products) are
+  computed for all n samples at once.  The transition matrices ``F_k = [[I, G_k], [0, I]]`` (G_k the 3x12
+  attitude row block of the module :mod:`estimator.ekf`) compose exactly into
+  ``Phi = [[I, S], [0, I]]``, ``S = sum_k G_k``, and the accumulated process noise is::
+
+      Q_n = sum_k Phi_{k+1:n} Q_k Phi_{k+1:n}^T,    Phi_{k+1:n} = [[I, B_k], [0, I]],  B_k = S - sum_{j<=k} G_j
+          = [[sum Qa_k + B_k Qp_k B_k^T,  sum B_k Qp_k], [sum Qp_k B_k^T,  sum Qp_k]]
+
+  so ``P_n = Phi P_0 Phi^T + Q_n`` costs a handful of 3x12 products.  The measurement updates touch only the
+  attitude columns of H (``H = [Ha, 0]``), so ``P H^T = P[:, :3] Ha^T`` and the Joseph form is applied in its
+  expanded form ``P - K H P - (K H P)^T + K S K^T`` (valid for any gain).
+
+The result (:class:`EKFResult`) holds, per sample: the attitude after that sample, D and b, their 1-sigma
+(posterior of the most recent update), the innovations and NIS of the update that closed on that sample (NaN
+elsewhere) and the gating flags.
+"""
+from __future__ import annotations
+
+import math
+from typing import TypedDict
+
+import numpy as np
+
+from initcal import quaternion as qt
+
+from .ekf import ATT, inv_small
+
+
+class EKFResult(TypedDict):
+    """Named arrays of a batch run (N samples; units as in :mod:`estimator.ekf`).
+
+    t (N,) s; quat (N, 4) body->NED scalar first; D (N, 3, 3); b (N, 3) output unit; D_std (N, 3, 3);
+    b_std (N, 3); attitude_std (N, 3) rad (world-frame error about N, E, D); update (N,) bool, an update
+    interval closed on this sample; acc_innovation (N, 3) m/s^2 in NED and mag_innovation (N, 3) (field
+    mode: NED, magnetometer unit; heading mode: rad in column 0, NaN in 1-2), NaN where no update ran;
+    acc_nis, mag_nis (N,) normalised innovation squared; acc_used, mag_used (N,) bool, the update passed the
+    chi-square gate; acc_samples, mag_samples (N,) int, samples of the interval that passed the norm gate.
+    """
+
+    t: np.ndarray
+    quat: np.ndarray
+    D: np.ndarray
+    b: np.ndarray
+    D_std: np.ndarray
+    b_std: np.ndarray
+    attitude_std: np.ndarray
+    update: np.ndarray
+    acc_innovation: np.ndarray
+    mag_innovation: np.ndarray
+    acc_nis: np.ndarray
+    mag_nis: np.ndarray
+    acc_used: np.ndarray
+    mag_used: np.ndarray
+    acc_samples: np.ndarray
+    mag_samples: np.ndarray
+
+
+def _allocate(t):
+    n = len(t)
+    nan3 = np.full((n, 3), np.nan)
+    return EKFResult(
+        t=np.asarray(t, dtype=float).copy(), quat=np.empty((n, 4)), D=np.empty((n, 3, 3)), b=np.empty((n, 3)),
+        D_std=np.empty((n, 3, 3)), b_std=np.empty((n, 3)), attitude_std=np.empty((n, 3)),
+        update=np.zeros(n, bool), acc_innovation=nan3, mag_innovation=nan3.copy(),
+        acc_nis=np.full(n, np.nan), mag_nis=np.full(n, np.nan), acc_used=np.zeros(n, bool),
+        mag_used=np.zeros(n, bool), acc_samples=np.zeros(n, int), mag_samples=np.zeros(n, int),
+    )
+
+
+def _check(t, gyro, acc, mag):
+    t = np.asarray(t, dtype=float)
+    gyro = np.asarray(gyro, dtype=float)
+    acc = np.asarray(acc, dtype=float)
+    n = len(t)
+    if gyro.shape != (n, 3) or acc.shape != (n, 3):
+        raise ValueError(f"gyro and acc must be ({n}, 3), got {gyro.shape} and {acc.shape}")
+    if mag is not None:
+        mag = np.asarray(mag, dtype=float)
+        if mag.shape != (n, 3):
+            raise ValueError(f"mag must be ({n}, 3), got {mag.shape}")
+    return t, gyro, acc, mag
+
+
+def _record_state(res, k, ekf):
+    sd = np.sqrt(np.clip(np.diag(ekf.P), 0.0, None))
+    res["D_std"][k] = sd[3:12].reshape(3, 3)
+    res["b_std"][k] = sd[12:]
+    res["attitude_std"][k] = sd[:3]
+    res["D"][k] = ekf.D
+    res["b"][k] = ekf.b
+
+
+def _record_last(res, k, last):
+    res["update"][k] = True
+    res["acc_samples"][k] = last["acc_n"]
+    res["mag_samples"][k] = last["mag_n"]
+    if last["acc_y"] is not None:
+        res["acc_innovation"][k] = last["acc_y"]
+        res["acc_nis"][k] = last["acc_nis"]
+        res["acc_used"][k] = last["acc_used"]
+    if last["mag_y"] is not None:
+        y = last["mag_y"]
+        res["mag_innovation"][k, : len(y)] = y
+        res["mag_nis"][k] = last["mag_nis"]
+        res["mag_used"][k] = last["mag_used"]
+
+
+def run_reference(ekf, t, gyro, acc, mag=None) -> EKFResult:
+    """Per-sample loop over :meth:`GyroCalEKF.step` (the pure-Python reference path)."""
+    t, gyro, acc, mag = _check(t, gyro, acc, mag)
+    res = _allocate(t)
+    dts = np.diff(t, prepend=t[0] - 1.0 / ekf.rate)
+    for k in range(len(t)):
+        closed = ekf.step(gyro[k], acc[k], None if mag is None else mag[k], dts[k])
+        res["quat"][k] = ekf.q
+        if closed or k == 0:
+            _record_state(res, k, ekf)
+            if closed:
+                _record_last(res, k, ekf.last)
+        else:
+            for key in ("D", "b", "D_std", "b_std", "attitude_std"):
+                res[key][k] = res[key][k - 1]
+    return res
+
+
+# ------------------------------------------------------------------------------------------------------
+def _homogeneous_matrix(q):
+    """Rotation matrix of a quaternion as a homogeneous quadratic form (equal to R(q) for unit q)."""
+    w, x, y, z = q
+    return np.array([[w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z]])
+
+
+def _bilinear_tables():
+    """Constant tables: the Hamilton product ``(p ⊗ q)_i = sum_jk T[i, j, k] p_j q_k`` as a (4, 16) matrix and
+    the rotation matrix ``R_ab = sum_jk U[ab, j, k] q_j q_k`` as a (9, 16) matrix."""
+    e = np.eye(4)
+    T = np.zeros((4, 4, 4))
+    U = np.zeros((9, 4, 4))
+    for j in range(4):
+        for k in range(4):
+            T[:, j, k] = qt.multiply(e[j], e[k])
+            if j == k:
+                U[:, j, k] = _homogeneous_matrix(e[j]).ravel()
+            else:
+                U[:, j, k] = 0.5 * (_homogeneous_matrix(e[j] + e[k]) - _homogeneous_matrix(e[j])
+                                    - _homogeneous_matrix(e[k])).ravel()
+    return T.reshape(4, 16).T.copy(), U.reshape(9, 16).T.copy()
+
+
+_QMUL, _QMAT = _bilinear_tables()
+
+
+def _qmul_many(a, b):
+    """Row-wise Hamilton products of (m, 4) arrays through the constant table."""
+    return (a[:, :, None] * b[:, None, :]).reshape(len(a), 16) @ _QMUL
+
+
+def _matrices(q):
+    """Rotation matrices, flattened row-major, (n, 9), of unit quaternions (n, 4)."""
+    return (q[:, :, None] * q[:, None, :]).reshape(len(q), 16) @ _QMAT
+
+
+def _prefix_product(dq):
+    """Cumulative Hamilton products ``C_k = dq_0 ⊗ ... ⊗ dq_k`` (Hillis-Steele scan), (n, 4)."""
+    c = dq.copy()
+    s = 1
+    n = len(c)
+    while s < n:
+        c[s:] = _qmul_many(c[:-s], c[s:])
+        s *= 2
+    return c
+
+
+def _sparse_update(ekf, z, y, Ha, R):
+    """Joint Joseph-form update with H = [Ha, 0] (attitude columns only), then the reset.
+
+    A stacked accelerometer + magnetometer measurement (independent noise) is processed as two sequential
+    3-row updates, the second with its innovation re-linearised at the first's estimate, ``y2 - Ha2 dx``:
+    exactly the joint update, with closed-form 3x3 inverses.
+    """
+    P = ekf.P
+    ekf.z = z[:, None]
+    ekf.y = y[:, None]
+    ekf.S = Ha @ P[ATT, ATT] @ Ha.T + R
+    ekf.SI = None  # computed on access
+    ekf.R = R
+    ekf._log_likelihood = ekf._likelihood = ekf._mahalanobis = None
+    m = len(y)
+    cuts = [(0, m)] if m <= 3 else [(0, 3), (3, m)]
+    dx = np.zeros(15)
+    Ks = []
+    for lo, hi in cuts:
+        H = Ha[lo:hi]
+        PHt = P[:, ATT] @ H.T
+        S = H @ PHt[ATT] + R[lo:hi, lo:hi]
+        K = PHt @ inv_small(S)
+        KHP = K @ PHt.T
+        P = P - KHP - KHP.T + (K @ S) @ K.T
+        dx += K @ (y[lo:hi] - H @ dx[ATT])
+        Ks.append(K)
+    ekf.P = P
+    ekf.K = Ks[0] if len(Ks) == 1 else np.concatenate(Ks, axis=1)
+    ekf.reset(dx, sync=False)
+
+
+def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
+    """The fast batch core (module docstring): same results as :func:`run_reference`."""
+    t, gyro, acc, mag = _check(t, gyro, acc, mag)
+    res = _allocate(t)
+    N = len(t)
+    if N == 0:
+        return res
+    dts = np.diff(t, prepend=t[0] - 1.0 / ekf.rate)
+    if np.any(dts <= 0):
+        raise ValueError("time stamps must be strictly increasing")
+    use_mag = mag is not None and ekf.options.mag_mode != "off"
+    start = 0
+    if not ekf.initialized:
+        ekf.initialize(acc[0], mag[0] if use_mag else None)
+        res["quat"][0] = ekf.q
+        start = 1
+    _record_state(res, 0, ekf)
+    recorded = np.zeros(N, bool)
+    recorded[0] = True
+    noise = ekf.noise
+    g = noise.gravity
+    qg2 = noise.gyro_noise**2
+    W = np.array([noise.matrix_rw**2] * 9 + [noise.bias_rw**2] * 3)
+    sqrtW = np.sqrt(W)
+    # norm gates, vectorised once; rejected samples are zeroed so that block sums can use all of them
+    acc_ok = np.abs(np.linalg.norm(acc, axis=1) - g) < noise.acc_gate
+    acc_z = np.where(acc_ok[:, None], acc, 0.0)
+    acc_cnt = np.concatenate([[0], np.cumsum(acc_ok)])
+    use_mag = use_mag and ekf.mag_ref is not None
+    if use_mag:
+        mref = math.sqrt(float(ekf.mag_ref @ ekf.mag_ref))
+        mag_norm = np.linalg.norm(mag, axis=1)
+        mag_ok = np.abs(mag_norm - mref) < noise.mag_gate_rel * mref
+        mag_z = np.where(mag_ok[:, None], mag, 0.0)
+        mag_cnt = np.concatenate([[0], np.cumsum(mag_ok)])
+    ue = ekf.update_every
+    quat = res["quat"]
+    wts = np.empty((ue, 8))  # per-sample weights of the block sums (see below)
+    i = start
+    while i < N:
+        n = min(ue - ekf.count, N - i)
+        j = i + n
+        dt = dts[i:j]
+        M = ekf.M
+        w = (gyro[i:j] - ekf.b) @ M.T
+        # nominal attitude: rotations exp(w dt), their prefix product, q_k = q_0 ⊗ C_k
+        v = w * dt[:, None]
+        ang = np.sqrt((v * v).sum(axis=1))
+        dq = np.empty((n, 4))
+        h = np.maximum(0.5 * ang, 1e-300)
+        dq[:, 0] = np.cos(h)
+        dq[:, 1:] = v * (0.5 * np.sin(h) / h)[:, None]
+        C = _prefix_product(dq) if n > 1 else dq
+        qw, qx, qy, qz = ekf.q.tolist()
+        qn = C @ np.array([[qw, qx, qy, qz], [-qx, qw, qz, -qy], [-qy, -qz, qw, qx], [-qz, qy, -qx, qw]])
+        qn /= (np.sqrt((qn * qn).sum(axis=1)) * np.where(qn[:, 0] < 0, -1.0, 1.0))[:, None]
+        qs = np.concatenate([ekf.q[None, :], qn])
+        Rm = _matrices(qs)  # (n+1, 9): start of step k = Rm[k], end = Rm[k+1]
+        # transition: S = sum_k G_k with G_k = -[A_k kron(I, w_k^T), A_k], A_k = dt_k R_{k-1} M, from the sums
+        # Tw = sum_k dt_k R_{k-1} (x) w_k and Tb = sum_k dt_k R_{k-1}; the tau-weighted twins give
+        # sum_k dt_k B_k = sum_j G_j tau_j (tau_j = time elapsed in the block before step j), the cross noise term.
+        tau = np.cumsum(dt) - dt
+        wt = wts[:n]
+        wt[:, 0:3] = v
+        wt[:, 3] = dt
+        wt[:, 4:7] = v * tau[:, None]
+        wt[:, 7] = dt * tau
+        T = Rm[:-1].T @ wt  # (9, 8): rows (a, l) of R, columns the weights
+        Tw = T[:, 0:3].reshape(3, 3, 3)
+        Tw2 = T[:, 4:7].reshape(3, 3, 3)
+        S = np.empty((3, 12))
+        S2 = np.empty((3, 12))
+        S[:, :9] = -np.einsum("li,alj->aij", M, Tw).reshape(3, 9)
+        S[:, 9:] = -T[:, 3].reshape(3, 3) @ M
+        S2[:, :9] = -np.einsum("li,alj->aij", M, Tw2).reshape(3, 9)
+        S2[:, 9:] = -T[:, 7].reshape(3, 3) @ M
+        # gyro noise: sum_k qg2 dt_k R_{k-1} M M^T R_{k-1}^T
+        RM = (Rm[:-1].reshape(n, 3, 3) @ M) * np.sqrt(dt)[:, None, None]
+        Ac = RM.transpose(1, 0, 2).reshape(3, 3 * n)
+        Qaa = qg2 * (Ac @ Ac.T)
+        P = ekf.P
+        Pap = P[ATT, 3:]
+        X = Pap + S @ P[3:, 3:]
+        Paa = P[ATT, ATT] + S @ Pap.T + X @ S.T + Qaa
+        P[ATT, ATT] = 0.5 * (Paa + Paa.T)
+        P[ATT, 3:] = X + S2 * W
+        P[3:, ATT] = P[ATT, 3:].T
+        P[3:, 3:] += np.diag(W * dt.sum())
+        ekf.q = qn[-1].copy()
+        ekf.n_samples += n
+        # pending world-frame averages: sum_k R_k a_k as one (3, 3n) @ (3n,) product
+        Re = Rm[1:].reshape(n, 3, 3).transpose(1, 0, 2).reshape(3, 3 * n)
+        ca = acc_cnt[j] - acc_cnt[i]
+        if ca:
+            ekf.acc_sum = ekf.acc_sum + Re @ acc_z[i:j].reshape(3 * n)
+            ekf.acc_n += int(ca)
+        if use_mag:
+            cm = mag_cnt[j] - mag_cnt[i]
+            if cm:
+                ekf.mag_sum = ekf.mag_sum + Re @ mag_z[i:j].reshape(3 * n)
+                ekf.mag_n += int(cm)
+        ekf.count += n
+        quat[i:j] = qn
+        if ekf.count >= ue:
+            stacked, last = ekf.gated_measurements()
+            if stacked is not None:
+                _sparse_update(ekf, *stacked)
+            quat[j - 1] = ekf.q
+            _record_state(res, j - 1, ekf)
+            _record_last(res, j - 1, last)
+            recorded[j - 1] = True
+        i = j
+    # forward-fill the per-update records
+    idx = np.maximum.accumulate(np.where(recorded, np.arange(N), 0))
+    for key in ("D", "b", "D_std", "b_std", "attitude_std"):
+        res[key] = res[key][idx]
+    ekf._sync_x()
+    ekf.x_post = ekf.x.copy()
+    ekf.P_post = ekf.P.copy()
+    return res
+

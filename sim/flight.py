@@ -1,0 +1,159 @@
+"""Simulated flights for the online calibration filter: manoeuvring, hover and level turns.
+
+Frames: world = NED, body = sensor frame, quaternions body->NED scalar first; SI units (rad/s, m/s^2, s).
+
+The body rate ``omega`` is a smooth random process and the true attitude is its exact zero-order-hold
+integral: ``quat[k] = quat[k-1] ⊗ exp(omega[k] * (t[k] - t[k-1]))`` (the convention of
+:mod:`estimator.ekf`, whose nominal propagation is the same map), so that a filter fed the true rate would
+reproduce the true attitude to rounding and every attitude error it makes comes from noise and calibration.
+
+Kinds of flight (:class:`FlightConfig` ``kind``):
+
+* ``"manoeuvre"``: roll and pitch oscillate smoothly (``tilt_deg``), yaw swings through large turns
+  (``yaw_deg``): every gyro axis turns both ways, at rates up to about ``max_rate``.
+* ``"hover"``: a still hover with a small wobble (``wobble_deg``) and no turns: the gyro matrix D is not
+  observable (rates ~0), only the bias is.
+* ``"level_turn"``: level flight turning about the vertical at ``turn_rate`` with the small wobble: only the
+  column of D along the vertical body axis is observable.
+
+Linear acceleration (``lin_acc``, m/s^2) comes as bursts: smooth (1 - cos) pulses of random direction and
+duration 1-3 s, occupying about ``burst_fraction`` of the time; between them the vehicle flies at constant
+velocity.  The accelerometer's gate in the filter rejects most of a burst; ``lin_acc=0`` disables them.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from initcal import quaternion as qt
+from initcal.model import GyroCalibration
+
+from .sensors import AccelModel, GyroModel, MagModel, simulate_imu
+from .trajectory import Trajectory
+
+
+@dataclass
+class FlightConfig:
+    """Knobs of a simulated flight.
+
+    duration: s; rate: Hz; kind: "manoeuvre", "hover" or "level_turn";
+    tilt_deg: roll/pitch amplitude of the manoeuvres, degrees; yaw_deg: yaw swing amplitude, degrees;
+    period: typical period of the attitude oscillations, s; wobble_deg: hover / level-turn wobble, degrees;
+    turn_rate: level-turn rate, deg/s; lin_acc: peak linear acceleration of a burst, m/s^2;
+    burst_fraction: fraction of the time spent in acceleration bursts.
+    """
+
+    duration: float = 600.0
+    rate: float = 100.0
+    kind: str = "manoeuvre"
+    tilt_deg: float = 35.0
+    yaw_deg: float = 180.0
+    period: float = 8.0
+    wobble_deg: float = 0.5
+    turn_rate: float = 10.0
+    lin_acc: float = 2.0
+    burst_fraction: float = 0.1
+
+
+def _smooth_signal(t, amp, period, rng, n_tones=4):
+    """A random smooth zero-mean signal (sum of tones of periods ~ period/3..period*2) and its derivative."""
+    x = np.zeros_like(t)
+    xd = np.zeros_like(t)
+    weights = rng.uniform(0.5, 1.0, n_tones)
+    weights /= weights.sum()
+    for w in weights:
+        f = 1.0 / (period * rng.uniform(0.35, 2.0))
+        ph = rng.uniform(0.0, 2.0 * np.pi)
+        x += amp * w * np.sin(2 * np.pi * f * t + ph)
+        xd += amp * w * 2 * np.pi * f * np.cos(2 * np.pi * f * t + ph)
+    return x, xd
+
+
+def _euler_rates_to_body(roll, pitch, droll, dpitch, dyaw):
+    """Body rate (rad/s) of ZYX Euler angles (yaw-pitch-roll, body->NED) from their time derivatives."""
+    sr, cr = np.sin(roll), np.cos(roll)
+    sp, cp = np.sin(pitch), np.cos(pitch)
+    return np.stack([droll - sp * dyaw, cr * dpitch + sr * cp * dyaw, -sr * dpitch + cr * cp * dyaw], axis=-1)
+
+
+def _bursts(t, peak, fraction, rng):
+    """Linear acceleration bursts in NED, m/s^2: (1 - cos) pulses of random direction, 1-3 s each."""
+    acc = np.zeros((len(t), 3))
+    if peak <= 0 or fraction <= 0 or len(t) < 2:
+        return acc
+    total = t[-1] - t[0]
+    n = max(int(fraction * total / 2.0), 1)
+    for _ in range(n):
+        dur = rng.uniform(1.0, 3.0)
+        start = rng.uniform(t[0], max(t[-1] - dur, t[0]))
+        sel = (t >= start) & (t <= start + dur)
+        d = rng.standard_normal(3)
+        d /= np.linalg.norm(d)
+        s = (t[sel] - start) / dur
+        acc[sel] += peak * rng.uniform(0.5, 1.0) * 0.5 * (1 - np.cos(2 * np.pi * s))[:, None] * d
+    return acc
+
+
+def flight_trajectory(config: FlightConfig | None = None, rng=None, **overrides) -> Trajectory:
+    """A ground-truth flight (see the module docstring); keyword overrides set :class:`FlightConfig` fields."""
+    cfg = config or FlightConfig()
+    if overrides:
+        cfg = FlightConfig(**{**cfg.__dict__, **overrides})
+    if cfg.kind not in ("manoeuvre", "hover", "level_turn"):
+        raise ValueError(f"unknown flight kind {cfg.kind!r}; use 'manoeuvre', 'hover' or 'level_turn'")
+    rng = np.random.default_rng(rng)
+    n = int(round(cfg.duration * cfg.rate)) + 1
+    t = np.arange(n) / cfg.rate
+    if cfg.kind == "manoeuvre":
+        roll, droll = _smooth_signal(t, np.deg2rad(cfg.tilt_deg), cfg.period, rng)
+        pitch, dpitch = _smooth_signal(t, np.deg2rad(cfg.tilt_deg), cfg.period, rng)
+        yaw, dyaw = _smooth_signal(t, np.deg2rad(cfg.yaw_deg), 3 * cfg.period, rng)
+    else:
+        roll, droll = _smooth_signal(t, np.deg2rad(cfg.wobble_deg), 2.0, rng)
+        pitch, dpitch = _smooth_signal(t, np.deg2rad(cfg.wobble_deg), 2.0, rng)
+        yaw, dyaw = _smooth_signal(t, np.deg2rad(cfg.wobble_deg), 2.0, rng)
+        if cfg.kind == "level_turn":
+            dyaw = dyaw + np.deg2rad(cfg.turn_rate)
+            yaw = yaw + np.deg2rad(cfg.turn_rate) * t
+    omega = _euler_rates_to_body(roll, pitch, droll, dpitch, dyaw)
+    yaw0 = rng.uniform(-np.pi, np.pi)
+    from scipy.spatial.transform import Rotation
+
+    q0 = qt.from_rotation(Rotation.from_euler("ZYX", [yaw0 + yaw[0], pitch[0], roll[0]]))
+    quat = qt.integrate(q0, omega[1:], np.diff(t))
+    lin_acc = _bursts(t, cfg.lin_acc, cfg.burst_fraction, rng)
+    return Trajectory(t, quat, omega, lin_acc, [])
+
+
+def random_calibration(rng, matrix_error=0.01, bias=0.01, unit="rad/s"):
+    """A true calibration near nominal: ``D = I + matrix_error * N(0,1)`` per entry, ``b = bias * N(0,1)``."""
+    rng = np.random.default_rng(rng)
+    return GyroCalibration(np.eye(3) + matrix_error * rng.standard_normal((3, 3)),
+                           bias * rng.standard_normal(3), unit=unit, method="truth")
+
+
+def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration | None = None, rng=None,
+                    gyro_noise=5e-4, bias_rw=1e-5, acc_noise=0.05, mag_noise=0.5, with_mag=True, **overrides):
+    """A simulated flight log (:class:`initcal.ImuLog` with truth) for the online calibration filter.
+
+    ``gyro_noise`` is the white noise density (rad/s/sqrt(Hz); per-sample std ``gyro_noise * sqrt(rate)``),
+    ``bias_rw`` the bias random-walk density (rad/s/sqrt(s)), ``acc_noise`` (m/s^2) and ``mag_noise`` (uT) are
+    per-sample standard deviations: the same meanings as :class:`estimator.config.NoiseConfig`.  ``truth`` is
+    the true gyro calibration (default: :func:`random_calibration` with 1 % matrix errors).
+    """
+    rng = np.random.default_rng(rng)
+    cfg = config or FlightConfig()
+    if overrides:
+        cfg = FlightConfig(**{**cfg.__dict__, **overrides})
+    traj = flight_trajectory(cfg, rng)
+    truth = truth if truth is not None else random_calibration(rng)
+    log = simulate_imu(
+        traj,
+        GyroModel(truth, noise_std=gyro_noise * np.sqrt(cfg.rate), bias_rw=bias_rw),
+        AccelModel(noise_std=acc_noise),
+        MagModel(noise_std=mag_noise) if with_mag else None,
+        rng=rng,
+    )
+    log.meta["flight"] = cfg
+    return log
