@@ -120,7 +120,10 @@ def _euler_deg(quat):
     ok = np.all(np.isfinite(quat), axis=1) & (np.linalg.norm(quat, axis=1) > 0.5)
     if ok.any():
         ypr = Rotation.from_quat(quat[ok], scalar_first=True).as_euler("ZYX", degrees=True)
-        out[ok] = ypr[:, ::-1]
+        rpy = ypr[:, ::-1]
+        for k in (0, 2):  # roll and yaw wrap at +-180 deg: unwrap them for a readable curve
+            rpy[:, k] = np.rad2deg(np.unwrap(np.deg2rad(rpy[:, k])))
+        out[ok] = rpy
     return out
 
 
@@ -168,7 +171,7 @@ def plot_attitude(t, quat, path, t_ref=None, quat_ref=None, label="estimate", re
         ax[k].set_ylabel(f"{names[k]} [deg]")
     ax[0].legend(fontsize=7, loc="upper right")
     if has_ref:
-        ax[3].set_ylabel(f"angle to {ref_label} [deg]")
+        ax[3].set_ylabel("angle to reference [deg]")
         ax[3].legend(fontsize=7, loc="upper left")
     ax[-1].set_xlabel("t [s]")
     ax[0].set_title(title or "attitude (body->NED, ZYX Euler angles)")

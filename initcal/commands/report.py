@@ -59,8 +59,9 @@ def run(args):
     seg, seg_note = segment_or_none(log, nominal)
     if acc_note:
         seg_note = acc_note + "\n" + seg_note
-    figures = write_figures(log, out, seg=seg, cal=cal, nominal_scale=nominal)
-    text = summary_text(log, seg, seg_note, cal, nominal) + "\nfigures: " + ", ".join(
+    table = prediction_table(log, seg, cal, nominal) if seg is not None and seg.rotations else None
+    figures = write_figures(log, out, seg=seg, cal=cal, nominal_scale=nominal, table=table)
+    text = summary_text(log, seg, seg_note, cal, nominal, table) + "\nfigures: " + ", ".join(
         os.path.basename(f) for f in figures) + f" in {out}/"
     write_text(os.path.join(out, "summary.txt"), text + "\n")
     if not args.quiet:
@@ -151,7 +152,24 @@ def dead_reckon(log, omega, q0, start=0):
     from .. import quaternion as qt
 
     w = 0.5 * (omega[start:-1] + omega[start + 1:])
-    return log.t[start:], qt.integrate(q0, w, np.diff(log.t[start:]))
+    steps = qt.from_rotvec(w * np.diff(log.t[start:])[:, None])
+    return log.t[start:], prefix_product(np.asarray(q0, dtype=float), steps)
+
+
+def prefix_product(q0, steps):
+    """``[q0, q0 ⊗ s1, q0 ⊗ s1 ⊗ s2, ...]`` (N + 1, 4) for unit quaternion steps (N, 4), normalised.
+
+    A Hillis-Steele scan: log2(N) vectorised passes of :func:`initcal.quaternion.multiply` instead of N
+    Python-level products (the Hamilton product is associative), ~100x faster than a loop on long logs.
+    """
+    from .. import quaternion as qt
+
+    x = np.vstack([q0[None, :], steps])
+    k = 1
+    while k < len(x):
+        x[k:] = qt.multiply(x[:-k], x[k:])
+        k *= 2
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
 
 
 def attitude_curves(log, cal=None, nominal_scale=1.0, seg=None):
@@ -172,19 +190,23 @@ def attitude_curves(log, cal=None, nominal_scale=1.0, seg=None):
         n0 = max(1, min(len(log.t) // 100, 50))
         q0 = tilt_quaternion(log.acc[:n0].mean(axis=0))
     curves = {}
-    if log.units.get("gyro", "rad/s") == "rad/s" or nominal_scale != 1.0:
-        curves["gyro only, raw"] = dead_reckon(log, rates(log, None, nominal_scale, seg), q0, start)
+    if log.units.get("gyro", "rad/s") == "rad/s":
+        curves["gyro only, raw"] = dead_reckon(log, log.gyro, q0, start)
+    if seg is not None and seg.rests and (log.units.get("gyro", "rad/s") == "rad/s" or nominal_scale != 1.0):
+        omega = (log.gyro - rest_bias(log, seg)) / nominal_scale
+        curves["gyro only, rest bias removed"] = dead_reckon(log, omega, q0, start)
     if cal is not None:
         curves["gyro only, --cal"] = dead_reckon(log, rates(log, cal), q0, start)
     return curves, ref
 
 
-def write_figures(log, out, seg=None, cal=None, nominal_scale=1.0, which=None):
+def write_figures(log, out, seg=None, cal=None, nominal_scale=1.0, which=None, table=None):
     """Write the report figures to folder ``out``; returns the list of paths written.
 
     ``which``: a subset of ``("overview", "timing", "segmentation", "gravity_prediction", "attitude")``
     (default all that the log supports: segmentation needs rest windows, gravity_prediction rotations, and
-    attitude a rate in rad/s, a ``cal`` or a nominal scale).
+    attitude a rate in rad/s, a ``cal`` or a nominal scale).  ``table``: :func:`prediction_table`'s result if
+    already computed.
     """
     from .. import plots
     from ..progress import progress
@@ -201,8 +223,8 @@ def write_figures(log, out, seg=None, cal=None, nominal_scale=1.0, which=None):
         jobs.append(lambda: plots.plot_segmentation(log, seg, os.path.join(out, "segmentation.png")))
     if seg is not None and seg.rotations and "gravity_prediction" in which:
         def gravity_prediction():
-            table = prediction_table(log, seg, cal, nominal_scale)
-            return plots.plot_prediction_errors(table, os.path.join(out, "gravity_prediction.png")) if table else None
+            tab = table if table is not None else prediction_table(log, seg, cal, nominal_scale)
+            return plots.plot_prediction_errors(tab, os.path.join(out, "gravity_prediction.png")) if tab else None
         jobs.append(gravity_prediction)
     if "attitude" in which:
         def attitude():
@@ -257,7 +279,7 @@ def px4_comparison(log, cal=None):
     return lines
 
 
-def summary_text(log, seg=None, seg_note="", cal=None, nominal_scale=1.0):
+def summary_text(log, seg=None, seg_note="", cal=None, nominal_scale=1.0, table=None):
     """The report's text: the log, its sampling and units, warnings, references, segmentation, calibration."""
     timing = log.meta.get("timing") or {}
     u = log.units
@@ -286,7 +308,8 @@ def summary_text(log, seg=None, seg_note="", cal=None, nominal_scale=1.0):
         useless = seg.useless("gravity")
         lines.append(f"  rotations useless for gravity (full turns or turns about gravity): "
                      f"{', '.join(str(i + 1) for i in useless) if useless else 'none'}")
-        for label, e in prediction_table(log, seg, cal, nominal_scale).items():
+        tab = table if table is not None else prediction_table(log, seg, cal, nominal_scale)
+        for label, e in tab.items():
             lines.append(f"  gravity prediction error, {label}: median {np.median(e):.2f} deg, max {np.max(e):.2f} deg")
     if cal is not None:
         from .calibrate import summary

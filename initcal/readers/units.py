@@ -83,8 +83,8 @@ def check_units(log, source="log"):
 def check_timing(t, source="log"):
     """Sampling report of time stamps ``t`` (s): a dict and a list of warnings.
 
-    Returns ``(info, warnings)``; ``info`` has ``median_dt`` (s), ``rate_hz``, ``jitter`` (std of dt over its
-    median), ``min_dt``/``max_dt`` (s), ``gaps`` (list of (row, dt_s) of steps longer than 1.5 median steps,
+    Returns ``(info, warnings)``; ``info`` has ``median_dt`` (s), ``rate_hz``, ``jitter`` (std of the dt that are
+    not gaps, over the median dt), ``min_dt``/``max_dt`` (s), ``gaps`` (list of (row, dt_s) of steps longer than 1.5 median steps,
     row 1-based among data rows, the row after the gap) and ``dropped`` (samples missing in those gaps,
     estimated as round(dt / median) - 1 each).
     """
@@ -97,11 +97,11 @@ def check_timing(t, source="log"):
     dt = np.diff(t)
     med = float(np.median(dt))
     info.update(median_dt=med, rate_hz=1.0 / med if med > 0 else float("nan"),
-                jitter=float(np.std(dt) / med) if med > 0 else float("nan"),
                 min_dt=float(dt.min()), max_dt=float(dt.max()))
     if med <= 0:
         return info, warn
     big = np.flatnonzero(dt > 1.5 * med)
+    info["jitter"] = float(np.std(dt[dt <= 1.5 * med]) / med)  # the spread of the steps that are not gaps
     info["gaps"] = [(int(i) + 2, float(dt[i])) for i in big]
     info["dropped"] = int(np.sum(np.maximum(np.round(dt[big] / med) - 1, 0)))
     if len(big):
@@ -111,7 +111,7 @@ def check_timing(t, source="log"):
                     f"{dt[worst]:.3f} s before row {worst + 2}; the real dt is used throughout")
     if info["jitter"] > 0.05:
         warn.append(f"{source}: irregular sampling: dt varies from {1e3 * dt.min():.2f} to {1e3 * dt.max():.2f} "
-                    f"ms (std {100 * info['jitter']:.0f} % of the median); the real dt is used throughout")
+                    f"ms (std {100 * info['jitter']:.0f} % of the median, gaps excluded); the real dt is used throughout")
     if med > 1.0:
         warn.append(f"{source}: median time step is {med:.3g} 's': the time column is probably in ms or us; "
                     "pass --time-unit ms (or us)")
