@@ -23,6 +23,15 @@ from __future__ import annotations
 import sys
 
 TARGETS = ("px4", "ardupilot", "imu_tk", "imucal", "kalibr", "fusion")
+#: how ``raw = D @ omega + b`` maps onto each target's parameters (implemented in :mod:`initcal.convert`).
+MAPPING = {
+    "px4": "CAL_GYROn_xOFF = b; CAL_GYROn_xSCALE = diagonal of inv(D) (raw in rad/s)",
+    "ardupilot": "INS_GYROFFS_x = b (raw in rad/s)",
+    "imu_tk": "T K = inv(D) with T unit-diagonal, so K_j = inv(D)_jj and T = inv(D) diag(1/K); B = b",
+    "imucal": "K_g R_g = D * pi/180 with K_g_i = |row i of D * pi/180| and unit rows in R_g; b_g = b; K_ga = 0",
+    "kalibr": "D = M C_gyro_i (RQ decomposition: M lower triangular, C_gyro_i a rotation); A = 0 (raw in rad/s)",
+    "fusion": "misalignment diag(sensitivity) = inv(D) * 180/pi with a unit-diagonal misalignment; offset = b",
+}
 #: comment prefix of each target's file format (None: the format has no comments).
 _COMMENT = {"px4": "# ", "ardupilot": "# ", "imu_tk": None, "imucal": None, "kalibr": "# ", "fusion": "// "}
 
@@ -70,7 +79,7 @@ def export_text(cal, target, instance=0, scales=True):
     except ValueError as exc:
         raise InputError(f"cannot export to {target}: {exc}") from None
     notes = [f"{target}: {p.formula}",
-             f"mapping from gyrocal's raw = D @ omega + b (raw unit {cal.unit}): see initcal.convert.to_{target}"]
+             f"from gyrocal's raw = D @ omega + b (raw unit {cal.unit}): {MAPPING[target]}"]
     dropped = list(p.dropped) + extra
     notes += [f"left out: {d}" for d in dropped] or ["left out: nothing (the full model fits)"]
     std = p.std
