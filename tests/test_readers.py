@@ -21,6 +21,9 @@ FUSION = os.path.join(DATA, "fusion", "sensor_data_head.csv")
 ULOG = os.path.join(DATA, "px4_ulog", "sample_appended_multiple.ulg")
 BROAD = os.path.join(DATA, "broad", "02_undisturbed_slow_rotation_B_cut.hdf5")
 VQF = os.path.join(DATA, "vqf", "imu_data.npz")
+XSENS_GYRO = os.path.join(DATA, "imu_tk_xsens", "xsens_gyro_cut.txt")
+XSENS_ACC = os.path.join(DATA, "imu_tk_xsens", "xsens_acc_cut.txt")
+FERRARIS = os.path.join(DATA, "imucal_ferraris", "example_ferraris_session_head.csv")
 
 
 def quiet_read(*a, **k):
@@ -29,13 +32,14 @@ def quiet_read(*a, **k):
         return read_log(*a, **k)
 
 
-@pytest.mark.parametrize("path,fmt", [(FUSION, "fusion"), (ULOG, "ulog"), (BROAD, "broad"), (VQF, "npz")])
+@pytest.mark.parametrize("path,fmt", [(FUSION, "fusion"), (ULOG, "ulog"), (BROAD, "broad"), (VQF, "npz"),
+                                      (XSENS_GYRO, "imu_tk"), (FERRARIS, "imucal")])
 def test_detect_format(path, fmt):
     assert detect_format(path) == fmt
 
 
 def test_every_fixture_has_licence_and_attribution():
-    for name in ("fusion", "px4_ulog", "broad", "vqf"):
+    for name in ("fusion", "px4_ulog", "broad", "vqf", "imu_tk_xsens", "imucal_ferraris"):
         files = os.listdir(os.path.join(DATA, name))
         assert any(f.upper().startswith("LICEN") or f.endswith(".license") for f in files), name
         assert "ATTRIBUTION.md" in files, name
@@ -198,3 +202,24 @@ def test_check_timing_reports_gaps_and_dropped_samples():
     jitter = np.cumsum(0.01 + 0.003 * np.random.default_rng(0).uniform(-1, 1, 500))
     info, warn = check_timing(jitter)
     assert info["jitter"] > 0.05 and any("irregular sampling" in w for w in warn)
+
+
+def test_imu_tk_pair_through_the_dispatcher():
+    log = quiet_read(XSENS_GYRO)
+    assert log.meta["format"] == "imu_tk" and len(log) == 2000
+    assert log.units["gyro"] == "counts" and log.units["acc"] == "counts"
+    # first line of the cut gyro file: 4.0025600e+01 3.2795000e+04 3.2454000e+04 3.2526000e+04
+    assert log.t[0] == pytest.approx(40.0256) and list(log.gyro[0]) == [32795.0, 32454.0, 32526.0]
+    # either file of the pair gives the same log; counts are not second-guessed by the unit check
+    other = quiet_read(XSENS_ACC)
+    np.testing.assert_array_equal(other.gyro, log.gyro)
+    np.testing.assert_array_equal(other.acc, log.acc)
+    assert not [w for w in log.meta["warnings"] if "unit" in w or "counts" in w]
+
+
+def test_imucal_csv_through_the_dispatcher():
+    log = quiet_read(FERRARIS)
+    assert log.meta["format"] == "imucal" and len(log) == 2000
+    # first data row: 0,-0.6103515625,-0.30517578125,0.06103515625,10.3321142578125,... (gyro in deg/s)
+    np.testing.assert_allclose(log.gyro[0], np.array([-0.6103515625, -0.30517578125, 0.06103515625]) * DEG)
+    assert abs(log.rate - 102.4) < 1e-6 and log.meta["warnings"] == []

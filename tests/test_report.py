@@ -95,6 +95,10 @@ def test_calibrate_plots(capsys, session, tmp_path):
     ("fusion/sensor_data_head.csv", {"attitude.png"},
      ["(fusion): 2500 samples", "gaps", "mag uT"]),
     ("vqf/imu_data.npz", {"attitude.png", "segmentation.png"}, ["(npz): 13500 samples"]),
+    ("imu_tk_xsens/xsens_gyro_cut.txt", {"segmentation.png"},
+     ["(imu_tk): 2000 samples", "units: gyro counts", "accelerometer in counts: not calibrated"]),
+    ("imucal_ferraris/example_ferraris_session_head.csv", {"attitude.png", "segmentation.png"},
+     ["(imucal): 2000 samples"]),
 ])
 def test_report_on_each_fixture(capsys, tmp_path, path, expect, text):
     code, out, err = report(capsys, os.path.join(DATA, path), "--out", tmp_path)
