@@ -159,3 +159,26 @@ def test_progress_is_silent_off_a_terminal():
     stream = Tty()
     assert list(progress(items, desc="x", stream=stream)) == items
     assert "x" in stream.getvalue()
+
+
+def test_write_figures_with_an_ekf_result(tmp_path):
+    """What ``refine --plots`` draws: the EKF's D, b history and its attitude next to PX4's estimate."""
+    import warnings
+
+    from initcal.commands.report import write_figures
+    from initcal.plots import _nearest
+    from initcal.readers import read_log
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        log = read_log(os.path.join(DATA, "px4_ulog/sample_appended_multiple.ulg"))
+    att = log.meta["px4_attitude"]
+    n = len(log)
+    ekf = {"t": log.t, "quat": att["quat"][_nearest(att["t"], log.t)],
+           "D": np.tile(np.eye(3), (n, 1, 1)), "b": np.zeros((n, 3)),
+           "D_std": np.full((n, 3, 3), 1e-3), "b_std": np.full((n, 3), 1e-4)}
+    paths = write_figures(log, str(tmp_path), ekf=ekf, cal=GyroCalibration.identity(), cal_label="refined",
+                          which=("attitude", "ekf_history"))
+    assert sorted(os.path.basename(p) for p in paths) == ["attitude.png", "ekf_history.png"]
+    for p in paths:
+        check_png(p)

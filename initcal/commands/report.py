@@ -172,7 +172,7 @@ def prefix_product(q0, steps):
     return x / np.linalg.norm(x, axis=1, keepdims=True)
 
 
-def attitude_curves(log, cal=None, nominal_scale=1.0, seg=None):
+def attitude_curves(log, cal=None, nominal_scale=1.0, seg=None, cal_label="--cal"):
     """Gyro-only attitude estimates ``{label: (t, quat)}`` and the reference (or None) for the attitude figure."""
     ref = reference_attitude(log)
     start = 0
@@ -196,22 +196,27 @@ def attitude_curves(log, cal=None, nominal_scale=1.0, seg=None):
         omega = (log.gyro - rest_bias(log, seg)) / nominal_scale
         curves["gyro only, rest bias removed"] = dead_reckon(log, omega, q0, start)
     if cal is not None:
-        curves["gyro only, --cal"] = dead_reckon(log, rates(log, cal), q0, start)
+        curves[f"gyro only, {cal_label}"] = dead_reckon(log, rates(log, cal), q0, start)
     return curves, ref
 
 
-def write_figures(log, out, seg=None, cal=None, nominal_scale=1.0, which=None, table=None):
+def write_figures(log, out, seg=None, cal=None, nominal_scale=1.0, which=None, table=None, ekf=None,
+                  cal_label="--cal", truth_cal=None):
     """Write the report figures to folder ``out``; returns the list of paths written.
 
-    ``which``: a subset of ``("overview", "timing", "segmentation", "gravity_prediction", "attitude")``
-    (default all that the log supports: segmentation needs rest windows, gravity_prediction rotations, and
-    attitude a rate in rad/s, a ``cal`` or a nominal scale).  ``table``: :func:`prediction_table`'s result if
-    already computed.
+    ``which``: a subset of ``("overview", "timing", "segmentation", "gravity_prediction", "attitude",
+    "ekf_history")`` (default all that the log supports: segmentation needs rest windows, gravity_prediction
+    rotations, attitude a rate in rad/s, a ``cal`` or a nominal scale, ekf_history an ``ekf`` result).
+    ``table``: :func:`prediction_table`'s result if already computed.  ``ekf``: a batch EKF result
+    (:class:`estimator.EKFResult`: ``t``, ``quat``, ``D``, ``b``, ``D_std``, ``b_std``) drawn as
+    ``ekf_history.png`` (D and b with 3-sigma bands, ``truth_cal`` dashed) and as the curve "EKF" in
+    ``attitude.png`` next to the reference (optical truth, or PX4's own estimate for a ULog).
+    ``cal_label``: the legend name of ``cal``.
     """
     from .. import plots
     from ..progress import progress
 
-    which = set(which or ("overview", "timing", "segmentation", "gravity_prediction", "attitude"))
+    which = set(which or ("overview", "timing", "segmentation", "gravity_prediction", "attitude", "ekf_history"))
     os.makedirs(out, exist_ok=True)
     jobs = []
     if "overview" in which:
@@ -223,21 +228,25 @@ def write_figures(log, out, seg=None, cal=None, nominal_scale=1.0, which=None, t
         jobs.append(lambda: plots.plot_segmentation(log, seg, os.path.join(out, "segmentation.png")))
     if seg is not None and seg.rotations and "gravity_prediction" in which:
         def gravity_prediction():
-            tab = table if table is not None else prediction_table(log, seg, cal, nominal_scale)
+            tab = table if table is not None else prediction_table(log, seg, cal, nominal_scale, cal_label)
             return plots.plot_prediction_errors(tab, os.path.join(out, "gravity_prediction.png")) if tab else None
         jobs.append(gravity_prediction)
     if "attitude" in which:
         def attitude():
-            curves, ref = attitude_curves(log, cal, nominal_scale, seg)
+            curves, ref = attitude_curves(log, cal, nominal_scale, seg, cal_label)
+            if ekf is not None:
+                curves = {"EKF": (np.asarray(ekf["t"]), np.asarray(ekf["quat"])), **curves}
             if not curves:
                 return None
             (label, (t, q)), *rest = curves.items()
             kw = {} if ref is None else {"t_ref": ref[0], "quat_ref": ref[1], "ref_label": ref[2]}
+            title = ("attitude: EKF and the gyro alone" if ekf is not None else "attitude from the gyro alone") + (
+                "" if ref else " (gyro-only start: accelerometer tilt, yaw 0)")
             return plots.plot_attitude(t, q, os.path.join(out, "attitude.png"), label=label,
-                                       extra=dict(rest), **kw,
-                                       title="attitude from the gyro alone" + ("" if ref else
-                                                                               " (start: accelerometer tilt, yaw 0)"))
+                                       extra=dict(rest), title=title, **kw)
         jobs.append(attitude)
+    if ekf is not None and "ekf_history" in which:
+        jobs.append(lambda: plots.plot_ekf_history(ekf, os.path.join(out, "ekf_history.png"), truth=truth_cal))
     paths = []
     for job in progress(jobs, desc="figures"):
         p = job()
@@ -246,7 +255,7 @@ def write_figures(log, out, seg=None, cal=None, nominal_scale=1.0, which=None, t
     return paths
 
 
-def prediction_table(log, seg, cal=None, nominal_scale=1.0):
+def prediction_table(log, seg, cal=None, nominal_scale=1.0, cal_label="--cal"):
     """Gravity-prediction errors (deg, one per rotation) keyed by calibration label, for the figure and text."""
     from .. import evaluation
     from ..model import GyroCalibration
@@ -260,7 +269,7 @@ def prediction_table(log, seg, cal=None, nominal_scale=1.0):
         out[f"rest bias only (D = {nominal_scale:g} I)"] = evaluation.prediction_errors(
             log, seg, GyroCalibration(nominal_scale * np.eye(3), b, unit=unit))
     if cal is not None:
-        out["--cal"] = evaluation.prediction_errors(log, seg, cal)
+        out[cal_label] = evaluation.prediction_errors(log, seg, cal)
     return out
 
 
