@@ -22,9 +22,11 @@ class NoiseConfig:
     mag_gate_rel: accept a magnetometer update only when | |m| - |m_ref| | < mag_gate_rel * |m_ref|;
     chi2_gate: innovation chi-square gate probability (e.g. 0.999) applied to both updates;
     gravity: |g|, m/s^2;
-    acc_huber: pseudo-Huber threshold of the smoother's accelerometer residuals, in standard deviations
-    (linear acceleration beyond it has bounded influence);
-    mag_huber: the same for the magnetometer residuals (magnetic disturbances).
+    robust_loss: the smoother's loss on accelerometer and magnetometer residuals, "cauchy" (redescending:
+    linear acceleration and magnetic disturbances far beyond the scale lose their influence) or "huber"
+    (pseudo-Huber: bounded influence);
+    acc_robust: scale of that loss for the accelerometer residuals, in standard deviations;
+    mag_robust: the same for the magnetometer residuals.
     """
 
     gyro_noise: float = 5e-4
@@ -36,5 +38,6 @@ class NoiseConfig:
     mag_gate_rel: float = 0.15
     chi2_gate: float = 0.999
     gravity: float = 9.80665
-    acc_huber: float = 3.0
-    mag_huber: float = 3.0
+    robust_loss: str = "cauchy"
+    acc_robust: float = 3.0
+    mag_robust: float = 3.0

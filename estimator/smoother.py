@@ -1,0 +1,667 @@
+"""The batch smoother: maximum a posteriori attitude trajectory and gyro calibration of a whole log.
+
+An EKF only looks backwards; for a recorded log the whole-trajectory MAP estimate of attitude, ``D`` and ``b``
+(``raw = D @ omega + b``, :mod:`initcal.model`) is the best answer the data allow.  This module states it as a
+nonlinear least-squares problem, builds it with CasADi and solves it with IPOPT (exact sparse first and second
+derivatives, MUMPS).
+
+Model (frames: world = NED, body = sensor; quaternions body->NED, scalar first; SI units)
+------------------------------------------------------------------------------------------
+* **Knots.**  The attitude is a decision variable at knots ``t_k`` every ``knot_interval`` seconds (default
+  0.1 s: 6000 knots for 10 minutes at 100 Hz).  Each knot attitude is a local perturbation of a nominal
+  quaternion, ``q_k = qbar_k ⊗ E(delta_k)`` with ``E(d) = (1, d/2) / sqrt(1 + |d|^2/4)`` (a smooth chart that
+  equals the rotation-vector exponential to second order; ``delta`` in rad, body frame).  Why a local
+  3-vector and not a unit quaternion with a norm constraint: no constraints (IPOPT solves an unconstrained
+  problem, the Hessian is that of a least-squares cost), no sign ambiguity and the minimal 3 degrees of freedom,
+  so the Hessian at the optimum is invertible and gives the covariance directly.
+* **Gyro between knots.**  The raw gyro samples in ``[t_k, t_{k+1})`` are preintegrated (zero-order hold, the
+  real dt) through the current calibration ``thetabar = (D, b)`` into ``dQ_k`` together with its Jacobian
+  ``J_k`` (3x12) with respect to ``theta`` (on-manifold preintegration), so that
+  ``dQ_k(theta) ≈ dQ_k ⊗ E(J_k (theta - thetabar))``.  Residual:
+  ``r_g = 2 vec( (q_k ⊗ dQ_k(theta))^* ⊗ q_{k+1} ) / (gyro_noise sqrt(t_{k+1} - t_k))``.
+  The linearisation in ``theta`` is removed by relinearisation: after each IPOPT solve the nominal trajectory
+  and ``thetabar`` move to the solution and the gyro is preintegrated again, until the step is negligible
+  (``outer`` iterations, usually 2-3).  At the fixed point the model is the full nonlinear one.
+* **Accelerometer** (gravity direction) and **magnetometer** (field in NED) at each knot: the samples within
+  half a knot interval of ``t_k`` are rotated into the knot's body frame with the nominal sub-knot attitude
+  and averaged; residuals ``(abar_k - R_k^T (0, 0, -g)) / (acc_noise / sqrt(n_k))`` and
+  ``(mbar_k - R_k^T m_ned) / (mag_noise / sqrt(n_k))`` under a pseudo-Huber loss
+  ``rho(r) = 2 c^2 (sqrt(1 + |r|^2/c^2) - 1)`` (``c = NoiseConfig.acc_huber`` / ``mag_huber``, in standard
+  deviations) that bounds the influence of linear acceleration and magnetic disturbances.
+* **Field.**  ``m_ned`` given (absolute heading) or estimated (3 unknowns); when it is estimated or there is no
+  magnetometer, the heading of the whole trajectory is a gauge freedom, fixed by holding the first knot's
+  rotation about the vertical at the initial trajectory's heading.
+* **Prior** on ``theta`` from a :class:`~initcal.model.GyroCalibration` and its covariance (a stated broad
+  prior, 0.1 per entry of D and 0.1 output unit for b, when it has none).
+* **Noise** parameters: :class:`estimator.config.NoiseConfig`, the same the EKF uses.  ``D`` and ``b`` are
+  constant over the log (``matrix_rw``/``bias_rw`` are not used inside one window).
+
+Covariance: Gauss-Newton ``H = J^T W J`` of the whitened residuals at the optimum (``W`` the pseudo-Huber IRLS
+weights), marginalised onto the 12 calibration parameters by the Schur complement (sparse LU of the attitude
+block).
+
+Long logs: the log is cut into windows of at most ``max_window`` seconds (default 600 s); the windows are solved
+in order and each window's posterior ``(theta, covariance)`` is the next window's prior, so the last window's
+calibration carries the information of the whole log while memory stays that of one window.  Attitude is
+returned for every sample (the knots, with the gyro integrated between them and the knot-to-knot residual
+spread linearly over the interval).
+
+Failure: a solve that IPOPT does not finish (``Solve_Succeeded`` / ``Solved_To_Acceptable_Level``) or whose
+relinearisation does not settle raises :class:`SmootherNotConverged`; it carries the solver statistics, never a
+calibration.  Entry point: :func:`smooth`.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.spatial.transform import Rotation
+
+from initcal import quaternion as qt
+from initcal.errors import GyrocalError, InputError
+from initcal.imulog import ImuLog
+from initcal.model import GyroCalibration
+from sim.trajectory import right_jacobian
+
+from .config import NoiseConfig
+
+#: Broad prior used when the initial calibration has no covariance: std of each entry of D, and of b.
+BROAD_PRIOR_STD = (0.1, 0.1)
+_ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+_UP = np.array([0.0, 0.0, -1.0])
+
+
+class SmootherNotConverged(GyrocalError, RuntimeError):
+    """IPOPT did not converge or the relinearisation did not settle; ``stats`` says how far it got.
+
+    No calibration or attitude is attached: a non-converged solve is not an answer.
+    """
+
+    def __init__(self, message, stats):
+        super().__init__(message)
+        self.stats = stats
+
+
+@dataclass
+class SmootherResult:
+    """What :func:`smooth` returns (only for a converged solve).
+
+    calibration: :class:`GyroCalibration` (method ``"smoother"``) with the 12x12 covariance of (D row-major, b);
+    t (N,) s and quat (N, 4): attitude body->NED at every sample; knot_t (K,) s and knot_quat (K, 4): the
+    decision knots; mag_field_ned (3,) in the magnetometer's unit (or None); residuals: whitened residuals at the
+    optimum, ``"gyro"`` (K-1, 3), ``"acc"`` (K, 3), ``"mag"`` (K, 3) or None, with the robust weights
+    ``"acc_weight"``/``"mag_weight"`` (K,) (1: inlier, -> 0: down-weighted); stats: ``iterations`` (IPOPT,
+    summed), ``outer`` (relinearisations), ``time`` (s, wall), ``status`` (IPOPT's last), ``windows`` (list of
+    per-window stats), ``n_knots``.
+    """
+
+    calibration: GyroCalibration
+    t: np.ndarray
+    quat: np.ndarray
+    knot_t: np.ndarray
+    knot_quat: np.ndarray
+    mag_field_ned: np.ndarray | None
+    residuals: dict[str, Any]
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def matrix(self):
+        return self.calibration.matrix
+
+    @property
+    def bias(self):
+        return self.calibration.bias
+
+    @property
+    def covariance(self):
+        return self.calibration.covariance
+
+
+# --------------------------------------------------------------------------------------------------
+# numpy side: knots, preintegration, initial trajectory, measurement averaging
+# --------------------------------------------------------------------------------------------------
+def _chart(d):
+    """``E(d) = (1, d/2) / sqrt(1 + |d|^2/4)`` for (..., 3) -> (..., 4)."""
+    d = np.asarray(d, dtype=float)
+    q = np.concatenate([np.ones(d.shape[:-1] + (1,)), 0.5 * d], axis=-1)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def _chart_inv(q):
+    """Inverse of :func:`_chart` (sign chosen with w >= 0): ``d = 2 vec(q) / w``."""
+    q = np.asarray(q, dtype=float)
+    q = np.where(q[..., :1] < 0, -q, q)
+    return 2.0 * q[..., 1:] / q[..., :1]
+
+
+def knot_indices(t, knot_interval):
+    """Sample indices of the knots: every ``round(knot_interval * rate)`` samples, always including the last."""
+    n = len(t)
+    step = max(1, int(round(knot_interval / float(np.median(np.diff(t))))))
+    idx = np.arange(0, n - 1, step)
+    return np.append(idx, n - 1), step
+
+
+def preintegrate(t, gyro, D, b, knots, step):
+    """Preintegrate the raw gyro between knots through ``omega = inv(D) (raw - b)``.
+
+    Returns ``dq`` (K-1, 4) knot-to-knot rotations, ``jac`` (K-1, 3, 12) the Jacobian of their rotation vector
+    (right perturbation) with respect to ``(D row-major, b)``, and ``sub`` (K-1, step+1, 4) the cumulative
+    rotation from knot k to each sample of its interval (sample ``knots[k] + j``; padded with the last value).
+    Sample ``i``'s rate is held over ``[t_{i-1}, t_i]`` (zero-order hold ending at the sample, the convention
+    of :mod:`sim.flight` and the EKF: ``q_i = q_{i-1} ⊗ exp(omega_i (t_i - t_{i-1}))``).
+    """
+    n_int = len(knots) - 1
+    Minv = np.linalg.inv(D)
+    # padded (n_int, step) index grid of the gyro samples of each interval; dt = 0 on padding
+    j = np.arange(step)
+    idx = knots[:-1, None] + 1 + j[None, :]
+    valid = idx <= knots[1:, None]
+    idx = np.where(valid, idx, 1)
+    dt = np.where(valid, t[idx] - t[idx - 1], 0.0)
+    omega = (gyro[idx] - b) @ Minv.T  # (n_int, step, 3) rad/s
+    phi = omega * dt[..., None]
+    E = qt.from_rotvec(phi)
+    sub = np.empty((n_int, step + 1, 4))
+    sub[:, 0] = (1.0, 0.0, 0.0, 0.0)
+    for s in range(step):
+        sub[:, s + 1] = qt.multiply(sub[:, s], E[:, s])
+    sub /= np.linalg.norm(sub, axis=-1, keepdims=True)
+    dq = sub[:, -1]
+    # d omega / d theta = -Minv [kron(I, omega^T), I]
+    dw = np.zeros((n_int, step, 3, 12))
+    for r in range(3):
+        dw[..., r, 3 * r: 3 * r + 3] = omega
+    dw[..., 9:] = np.eye(3)
+    dw = -np.einsum("ij,...jk->...ik", Minv, dw)
+    Jr = right_jacobian(phi)  # (n_int, step, 3, 3)
+    jac = np.zeros((n_int, 3, 12))
+    R_after = np.broadcast_to(np.eye(3), (n_int, 3, 3)).copy()
+    for s in range(step - 1, -1, -1):
+        jac += np.einsum("nji,njk,nkl->nil", R_after, Jr[:, s], dw[:, s] * dt[:, s, None, None])
+        R_after = qt.to_matrix(E[:, s]) @ R_after
+    return dq, jac, sub
+
+
+def _spread(q_knots, dq, sub, knots, t, step):
+    """Attitude at every sample: ``q_k ⊗ sub_kj ⊗ E(s r_k)`` with r_k the knot-to-knot residual, s in [0, 1]."""
+    n = len(t)
+    pred = qt.multiply(q_knots[:-1], dq)
+    r = _chart_inv(qt.multiply(qt.conjugate(pred), q_knots[1:]))
+    out = np.empty((n, 4))
+    j = np.arange(step)
+    idx = knots[:-1, None] + j[None, :]
+    valid = idx < knots[1:, None]
+    frac = (t[np.minimum(idx, n - 1)] - t[knots[:-1], None]) / (t[knots[1:]] - t[knots[:-1]])[:, None]
+    qs = qt.multiply(qt.multiply(q_knots[:-1, None, :], sub[:, :step]), _chart(frac[..., None] * r[:, None, :]))
+    out[idx[valid]] = qs[valid]
+    out[-1] = q_knots[-1]
+    return qt.normalize(out)
+
+
+def _window_mean(x, knots, half):
+    """Mean of the rows of x within ``[k - half, k + half]`` samples of each knot; returns (mean, count)."""
+    n = len(x)
+    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+    lo = np.clip(knots - half, 0, n)
+    hi = np.clip(knots + half + 1, 0, n)
+    return (c[hi] - c[lo]) / (hi - lo)[:, None], (hi - lo)
+
+
+def _initial_attitude(log, dq, knots, step, g_dir_gain_tau, field_ned):
+    """Knot attitudes from the preintegrated gyro with a complementary correction towards the accelerometer's
+    tilt and the magnetometer's heading (time constant ``g_dir_gain_tau`` s); start from TRIAD on the first
+    0.5 s.  Heading reference: ``field_ned`` if given, else magnetic north (zero declination)."""
+    t = log.t
+    n0 = max(1, int(round(0.5 * log.rate)))
+    a0 = log.acc[:n0].mean(axis=0)
+    if log.has_mag:
+        m0 = log.mag[:n0].mean(axis=0)
+        ref = np.asarray(field_ned, float) if field_ned is not None else None
+        if ref is None:
+            # magnetic north: the horizontal part of the field defines north
+            rot_tilt, _ = Rotation.align_vectors([_UP], [a0])
+            mw = rot_tilt.apply(m0)
+            ref = np.array([np.hypot(mw[0], mw[1]), 0.0, mw[2]])
+        rot, _ = Rotation.align_vectors([_UP, ref / np.linalg.norm(ref)], [a0 / np.linalg.norm(a0),
+                                        m0 / np.linalg.norm(m0)], weights=[1.0, 0.01])
+    else:
+        ref = None
+        rot, _ = Rotation.align_vectors([_UP], [a0])
+    q = qt.from_rotation(rot)
+    K = len(knots)
+    half = step // 2
+    a_k, _ = _window_mean(log.acc, knots, half)
+    a_k = a_k / np.linalg.norm(a_k, axis=1, keepdims=True)
+    m_k = _window_mean(log.mag, knots, half)[0] if log.has_mag else None
+    alpha = 1.0 - np.exp(-np.diff(t[knots]) / g_dir_gain_tau)
+    ref_heading = np.arctan2(ref[1], ref[0]) if ref is not None else 0.0
+    # scalar loop (plain floats: ~20x faster than numpy calls on 3-vectors)
+    out = np.empty((K, 4))
+    out[0] = q
+    w, x, y, z = (float(v) for v in q)
+    dqs = dq.tolist()
+    ak = a_k.tolist()
+    mk = m_k.tolist() if m_k is not None else None
+    for k in range(K - 1):
+        bw, bx, by, bz = dqs[k]
+        w, x, y, z = (w * bw - x * bx - y * by - z * bz, w * bx + x * bw + y * bz - z * by,
+                      w * by - x * bz + y * bw + z * bx, w * bz + x * by - y * bx + z * bw)
+        # predicted body-frame "up" (specific force direction at rest): R^T (0, 0, -1)
+        px, py, pz = -2 * (x * z - w * y), -2 * (y * z + w * x), -(1 - 2 * (x * x + y * y))
+        mx_, my_, mz_ = ak[k + 1]
+        a = alpha[k]
+        # correction rotation vector (body) alpha * (v_meas x v_pred), applied on the right
+        cx, cy, cz = a * (my_ * pz - mz_ * py), a * (mz_ * px - mx_ * pz), a * (mx_ * py - my_ * px)
+        cw = 1.0
+        cx, cy, cz = 0.5 * cx, 0.5 * cy, 0.5 * cz
+        w, x, y, z = (w * cw - x * cx - y * cy - z * cz, w * cx + x * cw + y * cz - z * cy,
+                      w * cy - x * cz + y * cw + z * cx, w * cz + x * cy - y * cx + z * cw)
+        if mk is not None:
+            bx_, by_, bz_ = mk[k + 1]
+            # world-frame horizontal components of R m
+            hx = (1 - 2 * (y * y + z * z)) * bx_ + 2 * (x * y - w * z) * by_ + 2 * (x * z + w * y) * bz_
+            hy = 2 * (x * y + w * z) * bx_ + (1 - 2 * (x * x + z * z)) * by_ + 2 * (y * z - w * x) * bz_
+            err = (ref_heading - np.arctan2(hy, hx) + np.pi) % (2 * np.pi) - np.pi
+            s_ = 0.5 * a * err  # left multiplication by (1, 0, 0, s_) about the world vertical
+            w, x, y, z = (w - s_ * z, x - s_ * y, y + s_ * x, z + s_ * w)
+        nrm = (w * w + x * x + y * y + z * z) ** 0.5
+        w, x, y, z = w / nrm, x / nrm, y / nrm, z / nrm
+        out[k + 1] = (w, x, y, z)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# CasADi side
+# --------------------------------------------------------------------------------------------------
+def _sx_qmul(p, q):
+    pw, px, py, pz = p[0], p[1], p[2], p[3]
+    qw, qx, qy, qz = q[0], q[1], q[2], q[3]
+    return ca.vertcat(
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+    )
+
+
+def _sx_conj(q):
+    return ca.vertcat(q[0], -q[1], -q[2], -q[3])
+
+
+def _sx_chart(d):
+    return ca.vertcat(1, 0.5 * d) / ca.sqrt(1 + ca.sumsqr(d) / 4)
+
+
+def _sx_rotT(q, v):
+    """R(q)^T v for a unit quaternion q (world -> body)."""
+    w, u = q[0], q[1:4]
+    return (w * w - ca.dot(u, u)) * v + 2 * ca.dot(u, v) * u - 2 * w * ca.cross(u, v)
+
+
+#: layout of the per-interval parameter column: A = qbar_k^* qbar_{k+1} (4), B = dQ_k^* (4), J (36), weight (1)
+_NPG = 45
+#: per-knot parameter column: F = Rbar_k^T row-major (9), abar (3), w_a (1), mbar (3), w_m (1)
+_NPM = 17
+_SOLVER_CACHE: dict = {}
+
+
+def _rho(s, c, loss):
+    """Robust loss of a squared whitened norm ``s`` with scale ``c``: ~ s for s << c^2."""
+    if loss == "cauchy":
+        return c * c * ca.log(1 + s / (c * c))
+    if loss == "huber":
+        return 2 * c * c * (ca.sqrt(1 + s / (c * c)) - 1)
+    raise ValueError(f"unknown robust loss {loss!r}; use 'cauchy' or 'huber'")
+
+
+def _irls_weight(s, c, loss):
+    """d rho / d s: the weight of a residual in the Gauss-Newton normal equations (1 inlier, -> 0 outlier)."""
+    s = np.asarray(s, dtype=float)
+    return 1.0 / (1.0 + s / c**2) if loss == "cauchy" else 1.0 / np.sqrt(1.0 + s / c**2)
+
+
+def _functions(loss):
+    """Local residual functions and their local exact and Gauss-Newton Hessians (SX).
+
+    Gyro term k: local variables ``z = (delta_k, delta_{k+1}, dtheta)`` (18); measurement term k:
+    ``z = (delta_k, m_ned)`` (6).
+    """
+    d0, d1, dth = ca.SX.sym("d0", 3), ca.SX.sym("d1", 3), ca.SX.sym("dth", 12)
+    pg = ca.SX.sym("pg", _NPG)
+    A, B, J, wg = pg[0:4], pg[4:8], ca.reshape(pg[8:44], 12, 3).T, pg[44]
+    e = _sx_qmul(_sx_qmul(_sx_qmul(_sx_qmul(_sx_conj(_sx_chart(J @ dth)), B), _sx_conj(_sx_chart(d0))), A),
+                 _sx_chart(d1))
+    rg = wg * 2 * e[1:4]
+    zg = ca.vertcat(d0, d1, dth)
+    Jg = ca.jacobian(rg, zg)
+    fg = ca.Function("gyro_res", [d0, d1, dth, pg], [rg])
+    hg = (ca.Function("gyro_hess", [d0, d1, dth, pg], [ca.densify(ca.hessian(0.5 * ca.sumsqr(rg), zg)[0])]),
+          ca.Function("gyro_gn", [d0, d1, dth, pg], [ca.densify(Jg.T @ Jg)]))
+
+    d, m, g, c = ca.SX.sym("d", 3), ca.SX.sym("m", 3), ca.SX.sym("g"), ca.SX.sym("c", 2)
+    pm = ca.SX.sym("pm", _NPM)
+    F = ca.reshape(pm[0:9], 3, 3).T
+    qd = _sx_chart(d)
+    ra = pm[12] * (pm[9:12] - _sx_rotT(qd, F @ ca.vertcat(0, 0, -g)))
+    rm = pm[16] * (pm[13:16] - _sx_rotT(qd, F @ m))
+    sa, sm = ca.sumsqr(ra), ca.sumsqr(rm)
+    cost = 0.5 * (_rho(sa, c[0], loss) + _rho(sm, c[1], loss))
+    zm = ca.vertcat(d, m)
+    Ja, Jm = ca.jacobian(ra, zm), ca.jacobian(rm, zm)
+    sym = ca.SX.sym("s")
+    drho = [ca.substitute(ca.jacobian(_rho(sym, ci, loss), sym), sym, si) for ci, si in ((c[0], sa), (c[1], sm))]
+    wa, wm = drho
+    fm = ca.Function("meas_res", [d, m, g, c, pm], [ra, rm, cost])
+    hm = (ca.Function("meas_hess", [d, m, g, c, pm], [ca.densify(ca.hessian(cost, zm)[0])]),
+          ca.Function("meas_gn", [d, m, g, c, pm], [ca.densify(wa * Ja.T @ Ja + wm * Jm.T @ Jm)]))
+    return fg, hg, fm, hm
+
+
+def _assembly(K):
+    """Sparsity (upper triangle) of the global Hessian and the 0/1 matrix that sums the stacked local Hessians
+    (gyro terms, measurement terms, prior, gauge; each local matrix column-major) into its nonzeros."""
+    n = 3 * K + 15
+    k = np.arange(K - 1)
+    Gg = np.hstack([3 * k[:, None] + np.arange(6), np.broadcast_to(3 * K + np.arange(12), (K - 1, 12))])
+    k = np.arange(K)
+    Gm = np.hstack([3 * k[:, None] + np.arange(3), np.broadcast_to(3 * K + 12 + np.arange(3), (K, 3))])
+    blocks = [Gg, Gm, (3 * K + np.arange(12))[None, :], np.arange(3)[None, :]]
+    rows, cols, pos = [], [], []
+    offset = 0
+    for G in blocks:
+        nt, nl = G.shape
+        ii, jj = np.meshgrid(np.arange(nl), np.arange(nl), indexing="ij")
+        I = G[:, ii.ravel()]
+        Jc = G[:, jj.ravel()]
+        P = offset + np.arange(nt)[:, None] * nl * nl + (jj.ravel() * nl + ii.ravel())[None, :]
+        keep = I <= Jc
+        rows.append(I[keep]); cols.append(Jc[keep]); pos.append(P[keep])
+        offset += nt * nl * nl
+    rows, cols, pos = np.concatenate(rows), np.concatenate(cols), np.concatenate(pos)
+    key = cols.astype(np.int64) * n + rows
+    uniq, nz_of = np.unique(key, return_inverse=True)  # sorted by (col, row): CasADi's column-major order
+    ur, uc = uniq % n, uniq // n
+    colind = np.searchsorted(uc, np.arange(n + 1))
+    hess_sp = ca.Sparsity(n, n, colind.tolist(), ur.tolist())
+    A = sp.csc_matrix((np.ones(len(pos)), (nz_of, pos)), shape=(len(uniq), offset))
+    A_dm = ca.DM(ca.Sparsity(A.shape[0], A.shape[1], A.indptr.tolist(), A.indices.tolist()), A.data)
+    return hess_sp, A_dm, (ur, uc)
+
+
+def _build(n_knots, max_iter, tol, loss):
+    """The NLP for ``n_knots`` knots; cached by size.  Decision x = (delta (3K), dtheta (12), m_ned (3))."""
+    key = (n_knots, max_iter, tol, loss)
+    if key in _SOLVER_CACHE:
+        return _SOLVER_CACHE[key]
+    fg, hg, fm, hm = _functions(loss)
+    K = n_knots
+    X = ca.MX.sym("x", 3 * K + 15)
+    P = ca.MX.sym("p", _NPG * (K - 1) + _NPM * K + 12 + 144 + 3 + 1 + 1 + 2)
+    dl = ca.reshape(X[: 3 * K], 3, K)
+    dth = X[3 * K: 3 * K + 12]
+    m = X[3 * K + 12:]
+    o = 0
+    PG = ca.reshape(P[o: o + _NPG * (K - 1)], _NPG, K - 1); o += _NPG * (K - 1)
+    PM = ca.reshape(P[o: o + _NPM * K], _NPM, K); o += _NPM * K
+    e0 = P[o: o + 12]; o += 12
+    W = ca.reshape(P[o: o + 144], 12, 12); o += 144
+    gauge_u = P[o: o + 3]; o += 3
+    gauge_w = P[o]; o += 1
+    grav = P[o]; o += 1
+    c = P[o: o + 2]
+    gargs = (dl[:, :-1], dl[:, 1:], dth, PG)
+    margs = (dl, m, grav, c, PM)
+    rg = fg.map(K - 1)(*gargs)
+    ra, rm, cm = fm.map(K)(*margs)
+    rp = W @ (e0 + dth)
+    rgauge = gauge_w * ca.dot(gauge_u, dl[:, 0])
+    f = 0.5 * (ca.sumsqr(rg) + ca.sumsqr(rp) + rgauge ** 2) + ca.sum2(cm)
+    # exact Hessian, assembled from the local Hessians (CasADi's own MX Hessian of the mapped graph is
+    # correct but its construction grows quadratically with the number of knots)
+    hess_sp, A_dm, _ = _assembly(K)
+    Hg_ex, Hg_gn = (h.map(K - 1)(*gargs) for h in hg)
+    Hm_ex, Hm_gn = (h.map(K)(*margs) for h in hm)
+    WtW = W.T @ W
+    uu = gauge_w ** 2 * (gauge_u @ gauge_u.T)
+
+    def assemble(Hg, Hm):
+        return ca.MX(hess_sp, A_dm @ ca.vertcat(ca.vec(Hg), ca.vec(Hm), ca.vec(WtW), ca.vec(uu)))
+
+    lam_f = ca.MX.sym("lam_f")
+    lam_g = ca.MX.sym("lam_g", 0)
+    hess_lag = ca.Function("hess_lag", [X, P, lam_f, lam_g], [lam_f * assemble(Hg_ex, Hm_ex)],
+                           ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+    opts = {
+        "print_time": False,
+        "hess_lag": hess_lag,
+        "ipopt.print_level": int(__import__("os").environ.get("SMOOTHER_IPOPT_PRINT", 0)),
+        "ipopt.sb": "yes",
+        "ipopt.print_timing_statistics": "yes" if __import__("os").environ.get("SMOOTHER_IPOPT_PRINT") else "no",
+        "ipopt.max_iter": max_iter,
+        "ipopt.tol": tol,
+        "ipopt.acceptable_tol": 1e3 * tol,
+        "ipopt.linear_solver": "mumps",
+        "ipopt.mumps_pivot_order": int(__import__("os").environ.get("SMOOTHER_MUMPS_ORDER", 7)),
+    }
+    solver = ca.nlpsol("smoother", "ipopt", {"x": X, "p": P, "f": f}, opts)
+    res_fun = ca.Function("residuals", [X, P], [rg, ra, rm])
+    gn_fun = ca.Function("gauss_newton", [X, P], [assemble(Hg_gn, Hm_gn)])
+    out = (solver, res_fun, gn_fun)
+    _SOLVER_CACHE.clear()  # keep one problem size in memory
+    _SOLVER_CACHE[key] = out
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+def _prior_weight(cov):
+    """Upper-triangular W with W^T W = inv(cov)."""
+    info = np.linalg.inv(cov)
+    info = 0.5 * (info + info.T)
+    return np.linalg.cholesky(info).T
+
+
+def _solve_window(log, prior, cfg, q_init, knots, step, field_ned, max_iter, tol, max_outer):
+    t = log.t
+    K = len(knots)
+    if K < 3:
+        raise InputError(f"log: {len(t)} samples give only {K} knots; the smoother needs at least 3")
+    theta_prior = prior.vector
+    cov = prior.covariance
+    if cov is None:
+        cov = np.diag([BROAD_PRIOR_STD[0] ** 2] * 9 + [BROAD_PRIOR_STD[1] ** 2] * 3)
+    W = _prior_weight(cov)
+    theta = theta_prior.copy()
+    qbar = qt.normalize(q_init)
+    has_mag = log.has_mag
+    field_fixed = field_ned is not None or not has_mag
+    m = np.zeros(3) if not has_mag else (np.asarray(field_ned, float) if field_ned is not None else None)
+    solver, res_fun, gn_fun = _build(K, max_iter, tol, cfg.robust_loss)
+    half = step // 2
+    dts = np.diff(t[knots])
+    stats = {"iterations": 0, "outer": 0, "status": None, "n_knots": K, "ipopt_time": 0.0}
+    for outer in range(max_outer):
+        D, b = theta[:9].reshape(3, 3), theta[9:]
+        dq, jac, sub = preintegrate(t, log.gyro, D, b, knots, step)
+        qs = _spread(qbar, dq, sub, knots, t, step)
+        # sign continuity of consecutive nominal knots with the prediction
+        A = qt.multiply(qt.conjugate(qbar[:-1]), qbar[1:])
+        A = np.where((np.sum(A * dq, axis=1) < 0)[:, None], -A, A)
+        wg = 1.0 / (cfg.gyro_noise * np.sqrt(dts))
+        PG = np.hstack([A, qt.conjugate(dq), jac.reshape(-1, 36), wg[:, None]])
+        Rbar = qt.to_matrix(qbar)
+        a_w, n_a = _window_mean(qt.rotate(qs, log.acc), knots, half)
+        abar = np.einsum("kji,kj->ki", Rbar, a_w)
+        PMc = [Rbar.transpose(0, 2, 1).reshape(-1, 9), abar, (np.sqrt(n_a) / cfg.acc_noise)[:, None]]
+        if has_mag:
+            m_w, n_m = _window_mean(qt.rotate(qs, log.mag), knots, half)
+            if m is None:
+                m = m_w.mean(axis=0)
+            PMc += [np.einsum("kji,kj->ki", Rbar, m_w), (np.sqrt(n_m) / cfg.mag_noise)[:, None]]
+        else:
+            PMc += [np.zeros((K, 3)), np.zeros((K, 1))]
+        PM = np.hstack(PMc)
+        gauge_u = Rbar[0].T @ np.array([0.0, 0.0, 1.0])
+        gauge_w = 0.0 if field_ned is not None and has_mag else 1e4
+        p = np.concatenate([PG.ravel(), PM.ravel(), theta - theta_prior, W.T.ravel(), gauge_u, [gauge_w],
+                            [cfg.gravity], [cfg.acc_robust, cfg.mag_robust]])
+        x0 = np.concatenate([np.zeros(3 * K + 12), m])
+        lbx = np.full(3 * K + 15, -np.inf)
+        ubx = np.full(3 * K + 15, np.inf)
+        if field_fixed:
+            lbx[-3:] = ubx[-3:] = m
+        t0 = time.perf_counter()
+        sol = solver(x0=x0, p=p, lbx=lbx, ubx=ubx)
+        stats["ipopt_time"] += time.perf_counter() - t0
+        st = solver.stats()
+        stats["iterations"] += int(st.get("iter_count", 0))
+        for key_t in ("t_proc_nlp_f", "t_proc_nlp_grad_f", "t_proc_nlp_hess_l", "t_proc_total"):
+            stats.setdefault(key_t, 0.0)
+            stats[key_t] += float(st.get(key_t, 0.0))
+        stats["status"] = st.get("return_status")
+        stats["outer"] = outer + 1
+        if stats["status"] not in _ACCEPTED:
+            raise SmootherNotConverged(f"IPOPT stopped with status {stats['status']!r} after "
+                                       f"{st.get('iter_count')} iterations (relinearisation {outer + 1})", stats)
+        x = np.asarray(sol["x"]).ravel()
+        delta = x[: 3 * K].reshape(K, 3)
+        dth = x[3 * K: 3 * K + 12]
+        qbar = qt.normalize(qt.multiply(qbar, _chart(delta)))
+        theta = theta + dth
+        m = x[3 * K + 12:]
+        stats["last_step"] = float(max(np.abs(dth).max(), np.abs(delta).max()))
+        stats.setdefault("steps", []).append((int(st.get("iter_count", 0)), float(np.abs(dth).max()),
+                                              float(np.abs(delta).max())))
+        if np.abs(dth).max() < 1e-6 and np.abs(delta).max() < 1e-5:
+            break
+    else:
+        if not (np.abs(dth).max() < 1e-5 and np.abs(delta).max() < 1e-4):
+            raise SmootherNotConverged(f"relinearisation did not settle in {max_outer} iterations "
+                                       f"(last step {stats['last_step']:.2e})", stats)
+    # final residuals and covariance at the last linearisation point (x at zero perturbation == solution)
+    rg, ra, rm = (np.asarray(v).T for v in res_fun(x, p))
+    wa = _irls_weight(np.sum(ra**2, axis=1), cfg.acc_robust, cfg.robust_loss)
+    wm = _irls_weight(np.sum(rm**2, axis=1), cfg.mag_robust, cfg.robust_loss)
+    Hu = _to_scipy(gn_fun(x, p))
+    H = (Hu + sp.triu(Hu, 1).T).tocsc()
+    nuis = np.r_[0: 3 * K, (3 * K + 12 + np.arange(3)) if not field_fixed else np.array([], int)].astype(int)
+    cal_idx = np.arange(3 * K, 3 * K + 12)
+    Haa = H[nuis][:, nuis].tocsc()
+    Hab = H[nuis][:, cal_idx].toarray()
+    Hbb = H[cal_idx][:, cal_idx].toarray()
+    lu = spla.splu(Haa)
+    S = Hbb - Hab.T @ lu.solve(Hab)
+    cov_post = np.linalg.inv(0.5 * (S + S.T))
+    D, b = theta[:9].reshape(3, 3), theta[9:]
+    dq, jac, sub = preintegrate(t, log.gyro, D, b, knots, step)
+    quat = _spread(qbar, dq, sub, knots, t, step)
+    resid = {"gyro": rg, "acc": ra, "acc_weight": wa, "mag": rm if has_mag else None,
+             "mag_weight": wm if has_mag else None}
+    return theta, 0.5 * (cov_post + cov_post.T), qbar, quat, (m if has_mag else None), resid, stats
+
+
+def _to_scipy(dm):
+    """CasADi sparse DM -> scipy CSC."""
+    dm = ca.DM(dm)
+    sparsity = dm.sparsity()
+    rows, cols = sparsity.get_triplet()
+    return sp.csc_matrix((np.asarray(dm.nonzeros()), (rows, cols)), shape=dm.shape)
+
+
+def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig | None = None, *,
+           attitude_init=None, mag_field_ned=None, knot_interval=0.1, max_window=600.0, max_iter=100,
+           tol=1e-8, max_outer=6, init_tau=1.0):
+    """Batch MAP estimate of the attitude trajectory and of a constant gyro calibration (D, b) over ``log``.
+
+    Parameters
+    ----------
+    log : ImuLog
+        Raw gyro (output unit of ``init``), accelerometer (m/s^2) and optionally magnetometer (any unit; the
+        same unit as ``mag_field_ned`` and ``config.mag_noise``), time in s.
+    init : GyroCalibration, optional
+        Prior mean and covariance of (D, b); default the nominal D = I, b = 0 with the broad prior
+        :data:`BROAD_PRIOR_STD`.
+    config : NoiseConfig, optional
+        Noise densities shared with the EKF (gyro_noise rad/s/sqrt(Hz), acc_noise m/s^2 per sample, mag_noise
+        per sample, acc_huber / mag_huber in standard deviations, gravity m/s^2).
+    attitude_init : (N, 4) array, optional
+        Initial attitude at every sample (body->NED, scalar first), e.g. the EKF's; default a complementary
+        filter on the preintegrated gyro, accelerometer tilt and magnetometer heading.
+    mag_field_ned : (3,) array, optional
+        The Earth field in NED, in the magnetometer's unit; when given the heading is absolute, otherwise the
+        field is estimated and the heading is that of the initial trajectory at the first sample.
+    knot_interval : float
+        Seconds between attitude knots.
+    max_window : float
+        Longest window solved at once, s; longer logs are solved window by window, each window's posterior
+        being the next one's prior.
+    max_iter, tol : IPOPT's iteration limit and tolerance; max_outer: relinearisations per window.
+    init_tau : float
+        Time constant of the default initial complementary filter, s.
+
+    Returns
+    -------
+    SmootherResult
+
+    Raises
+    ------
+    SmootherNotConverged
+        IPOPT failed or the relinearisation did not settle (the exception's ``stats`` say how far it got).
+    InputError
+        The log is too short or has no finite samples.
+    """
+    cfg = config or NoiseConfig()
+    prior = init or GyroCalibration.identity()
+    log.validate(source="log")
+    t_start = time.perf_counter()
+    n = len(log)
+    n_win = max(1, int(np.ceil(log.duration / max_window - 1e-9)))
+    bounds = np.linspace(0, n - 1, n_win + 1).round().astype(int)
+    quat = np.empty((n, 4))
+    knot_t, knot_q, windows = [], [], []
+    residuals: dict[str, list] = {}
+    m_field = None
+    theta, cov = prior.vector, prior.covariance
+    for w in range(n_win):
+        lo, hi = bounds[w], bounds[w + 1] + 1
+        sub_log = log.slice(lo, hi)
+        knots, step = knot_indices(sub_log.t, knot_interval)
+        if attitude_init is not None:
+            q_init = np.asarray(attitude_init, float)[lo:hi][knots]
+        else:
+            D0, b0 = theta[:9].reshape(3, 3), theta[9:]
+            dq0, _, _ = preintegrate(sub_log.t, sub_log.gyro, D0, b0, knots, step)
+            q_init = _initial_attitude(sub_log, dq0, knots, step, init_tau, mag_field_ned)
+        wprior = GyroCalibration(theta[:9].reshape(3, 3), theta[9:], cov, unit=prior.unit)
+        theta, cov, qk, qw, m_field, res, st = _solve_window(
+            sub_log, wprior, cfg, q_init, knots, step, mag_field_ned, max_iter, tol, max_outer)
+        st["samples"] = (int(lo), int(hi))
+        windows.append(st)
+        quat[lo:hi] = qw
+        sl = slice(0 if w == 0 else 1, None)  # the shared boundary knot once
+        knot_t.append(sub_log.t[knots][sl])
+        knot_q.append(qk[sl])
+        for k, v in res.items():
+            if v is not None:
+                residuals.setdefault(k, []).append(v)
+    stats = {
+        "iterations": sum(s["iterations"] for s in windows),
+        "outer": sum(s["outer"] for s in windows),
+        "status": windows[-1]["status"],
+        "time": time.perf_counter() - t_start,
+        "n_knots": sum(s["n_knots"] for s in windows),
+        "windows": windows,
+        "knot_interval": knot_interval,
+    }
+    cal = GyroCalibration(theta[:9].reshape(3, 3), theta[9:], cov, unit=prior.unit, method="smoother",
+                          diagnostics={k: v for k, v in stats.items() if k != "windows"})
+    res_out = {k: np.concatenate(v) for k, v in residuals.items()}
+    res_out.setdefault("mag", None)
+    res_out.setdefault("mag_weight", None)
+    return SmootherResult(cal, log.t.copy(), quat, np.concatenate(knot_t), np.concatenate(knot_q), m_field,
+                          res_out, stats)
