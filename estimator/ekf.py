@@ -84,7 +84,16 @@ class EKFOptions:
     init_tilt_std, init_heading_std: 1-sigma of the initial attitude (rad) about the horizontal axes and the
     vertical; prior_matrix_std (unitless, per entry of D, relative to the scale of D) and prior_bias_std
     (output unit per unit of D's scale) are the broad prior used when the starting calibration has no
-    covariance.
+    covariance;
+    jacobian_shrink: ``c`` of the rate shrinkage in the D columns of F (:func:`jacobian_weight`).  The exact
+    error dynamics involve the *true* rate (``d omega = -M dD omega_true - M db - M n``); the nominal rate
+    ``omega = M (raw - b)`` carries the sample's noise, which is also what drives the attitude error, and
+    that correlation makes D's diagonal drift when the true rates are at the noise level (a still hover
+    drifted ~3 prior sigmas in 10 min).  ``omega_J = s omega`` with the Wiener-like factor
+    ``s_i = ws_i^2 / (ws_i^2 + c^2 sigma_w^2)`` per body axis, ``ws`` the nominal rate smoothed with time
+    constant ``jacobian_tau`` (s) so that the factor depends little on the sample's own noise, removes it at
+    rest; it changes F by < 0.1 % for rates above ~0.1 rad/s per axis with the default noise at 100 Hz;
+    0 disables it.
     """
 
     update_every: int | None = None
@@ -95,6 +104,8 @@ class EKFOptions:
     init_heading_std: float = 0.1
     prior_matrix_std: float = 0.05
     prior_bias_std: float = 0.05
+    jacobian_shrink: float = 3.0
+    jacobian_tau: float = 0.1
 
 
 def quat_exp(x, y, z):
@@ -122,6 +133,22 @@ def quat_matrix(q):
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def jacobian_weight(w_smooth, dt, ekf):
+    """Per-axis shrinkage ``s_i = ws_i^2 / (ws_i^2 + c^2 sigma_w^2)`` of the rate used in the D columns of F.
+
+    ``w_smooth`` (..., 3) rad/s is the exponentially smoothed nominal rate (time constant
+    ``options.jacobian_tau``), ``sigma_w^2 = gyro_noise^2 |M|_F^2 / (3 dt)`` the per-sample noise variance of
+    omega, ``c = options.jacobian_shrink`` (0 disables the shrinkage).  See :class:`EKFOptions`.
+    """
+    c = ekf.options.jacobian_shrink
+    if c <= 0:
+        return np.ones_like(w_smooth)
+    k = c * c * ekf.noise.gyro_noise**2 * float((ekf.M * ekf.M).sum()) / 3.0
+    r2 = w_smooth * w_smooth
+    dt = np.asarray(dt, dtype=float)
+    return r2 / (r2 + (k / dt)[..., None] if dt.ndim else r2 + k / dt)
 
 
 def inv_small(S):
@@ -243,6 +270,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self.P = np.zeros((15, 15))
         self.P[3:, 3:] = 0.5 * (cov12 + cov12.T)
         self.q = np.array([1.0, 0.0, 0.0, 0.0])
+        self.w_smooth = np.zeros(3)  # smoothed nominal rate, rad/s (for jacobian_weight)
         self.mag_ref = None if opts.mag_ref is None else np.asarray(opts.mag_ref, dtype=float)
         self.initialized = False
         self._chi2_3 = float(chi2.ppf(self.noise.chi2_gate, 3))
@@ -334,9 +362,12 @@ class GyroCalEKF(ExtendedKalmanFilter):
             raise ValueError(f"dt must be positive, got {dt}")
         u = np.asarray(u, dtype=float).reshape(3)
         w = self.M @ (u - self.b)
+        alpha = min(1.0, dt / self.options.jacobian_tau)
+        self.w_smooth = self.w_smooth + alpha * (w - self.w_smooth)
+        wj = w * jacobian_weight(self.w_smooth, dt, self)
         A = dt * qt.to_matrix(self.q) @ self.M
         F = np.eye(15)
-        F[ATT, MAT] = -A @ np.kron(np.eye(3), w[None, :])
+        F[ATT, MAT] = -A @ np.kron(np.eye(3), wj[None, :])
         F[ATT, BIAS] = -A
         Q = np.zeros((15, 15))
         Q[ATT, ATT] = self.noise.gyro_noise**2 / dt * A @ A.T

@@ -30,7 +30,7 @@ import numpy as np
 
 from initcal import quaternion as qt
 
-from .ekf import ATT, inv_small
+from .ekf import ATT, inv_small, jacobian_weight
 
 
 class EKFResult(TypedDict):
@@ -131,6 +131,34 @@ def run_reference(ekf, t, gyro, acc, mag=None) -> EKFResult:
 
 
 # ------------------------------------------------------------------------------------------------------
+_EMA_CACHE = {}
+
+
+def _smooth(w, dt, ekf):
+    """The exponential smoothing ``ws_k = ws_{k-1} + a_k (w_k - ws_{k-1})``, ``a_k = min(1, dt_k / tau)``,
+    over a block (updates ``ekf.w_smooth``); uniform steps use a cached (n, n) weight matrix."""
+    tau = ekf.options.jacobian_tau
+    n = len(w)
+    d0 = float(dt[0])
+    if n > 1 and dt[-1] == d0 and np.all(dt == d0):
+        key = (n, d0, tau)
+        if key not in _EMA_CACHE:
+            a = min(1.0, d0 / tau)
+            k = np.arange(n)
+            L = np.where(k[:, None] >= k[None, :], a * (1 - a) ** np.abs(k[:, None] - k[None, :]), 0.0)
+            _EMA_CACHE[key] = (L, (1 - a) ** (k + 1))
+        L, decay = _EMA_CACHE[key]
+        ws = L @ w + decay[:, None] * ekf.w_smooth
+    else:
+        ws = np.empty_like(w)
+        cur = ekf.w_smooth
+        for k in range(n):
+            cur = cur + min(1.0, float(dt[k]) / tau) * (w[k] - cur)
+            ws[k] = cur
+    ekf.w_smooth = ws[-1].copy()
+    return ws
+
+
 def _homogeneous_matrix(q):
     """Rotation matrix of a quaternion as a homogeneous quadratic form (equal to R(q) for unit q)."""
     w, x, y, z = q
@@ -275,9 +303,11 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
         # sum_k dt_k B_k = sum_j G_j tau_j (tau_j = time elapsed in the block before step j), the cross noise term.
         tau = np.cumsum(dt) - dt
         wt = wts[:n]
-        wt[:, 0:3] = v
+        ws = _smooth(w, dt, ekf)
+        vj = v * jacobian_weight(ws, dt, ekf)
+        wt[:, 0:3] = vj
         wt[:, 3] = dt
-        wt[:, 4:7] = v * tau[:, None]
+        wt[:, 4:7] = vj * tau[:, None]
         wt[:, 7] = dt * tau
         T = Rm[:-1].T @ wt  # (9, 8): rows (a, l) of R, columns the weights
         Tw = T[:, 0:3].reshape(3, 3, 3)

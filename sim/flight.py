@@ -50,7 +50,7 @@ class FlightConfig:
     tilt_deg: float = 35.0
     yaw_deg: float = 180.0
     period: float = 8.0
-    wobble_deg: float = 0.5
+    wobble_deg: float = 0.1
     turn_rate: float = 10.0
     lin_acc: float = 2.0
     burst_fraction: float = 0.1
