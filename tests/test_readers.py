@@ -134,7 +134,7 @@ def test_npz_vqf():
 def test_read_log_errors(tmp_path):
     with pytest.raises(InputError, match=r"unknown log format 'xyz'; use one of csv, fusion, ulog"):
         read_log(FUSION, format="xyz")
-    with pytest.raises(InputError, match=r"option\(s\) columns do not apply to the ulog format"):
+    with pytest.raises(InputError, match=r"option\(s\) columns \(--columns\) do not apply to the ulog format"):
         read_log(ULOG, columns={"t": "x"})
     bad = tmp_path / "broken.ulg"
     bad.write_bytes(b"not a ulog at all" * 10)

@@ -182,3 +182,21 @@ def test_write_figures_with_an_ekf_result(tmp_path):
     assert sorted(os.path.basename(p) for p in paths) == ["attitude.png", "ekf_history.png"]
     for p in paths:
         check_png(p)
+
+
+def test_format_option_and_unit_warnings_in_the_summary(capsys, tmp_path):
+    fusion = os.path.join(DATA, "fusion/sensor_data_head.csv")
+    cols = ",".join([f"t=Time (s)"] + [f"g{a}=Gyroscope {a.upper()} (deg/s)" for a in "xyz"]
+                    + [f"a{a}=Accelerometer {a.upper()} (g)" for a in "xyz"])
+    code, out, err = report(capsys, fusion, "--format", "csv", "--columns", cols, "--out", tmp_path / "a")
+    assert code == 0, err
+    assert "(csv): 2500 samples" in out
+    assert "probably in deg/s (" in out and "pass --gyro-unit deg/s" in out and "pass --acc-unit g" in out
+    code, out, err = report(capsys, fusion, "--format", "csv", "--columns", cols, "--gyro-unit", "deg/s",
+                            "--acc-unit", "g", "--out", tmp_path / "b")
+    assert code == 0 and "probably in deg/s" not in out and "--acc-unit g" not in out
+    code, out, err = report(capsys, fusion, "--format", "nope", "--out", tmp_path / "c")
+    assert code == 2 and "gyrocal: error: unknown log format 'nope'; use one of csv, fusion, ulog" in err
+    code, out, err = report(capsys, os.path.join(DATA, "vqf/imu_data.npz"), "--gyro-unit", "deg/s",
+                            "--out", tmp_path / "d")
+    assert code == 2 and "option(s) gyro_unit (--gyro-unit) do not apply to the npz format" in err

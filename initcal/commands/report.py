@@ -282,9 +282,17 @@ def px4_comparison(log, cal=None):
              "  offset [rad/s] " + " ".join(f"{v:+.5f}" for v in p["offset"])
              + "   scale " + " ".join(f"{v:.4f}" for v in p["scale"])]
     if cal is not None:
-        lines.append("  ours (--cal)   " + " ".join(f"{v:+.5f}" for v in cal.bias)
-                     + "   scale " + " ".join(f"{1.0 / cal.matrix[i, i]:.4f}" for i in range(3))
-                     + "   (on top of PX4's: sensor_combined is already corrected)")
+        from ..convert import to_px4
+
+        try:
+            ours = to_px4(cal, p["instance"])
+        except ValueError as exc:
+            lines.append(f"  ours (--cal): not expressible as PX4 parameters ({exc})")
+            return lines
+        lines.append("  ours (--cal)   " + " ".join(f"{v:+.5f}" for v in ours.offset)
+                     + "   scale " + " ".join(f"{v:.4f}" for v in ours.scale)
+                     + "   (on top of PX4's: sensor_combined is already corrected; "
+                     + "; ".join(ours.dropped) + ")")
     return lines
 
 

@@ -139,7 +139,8 @@ def read_log(path, format=None, check=True, **options):
     if not any(p.kind == p.VAR_KEYWORD for p in params.values()):
         extra = [k for k in options if k not in params]
         if extra:
-            raise InputError(f"option(s) {', '.join(extra)} do not apply to the {fmt} format")
+            names = ", ".join(f"{k} (--{k.replace('_', '-')})" for k in extra)
+            raise InputError(f"option(s) {names} do not apply to the {fmt} format (it records its own units)")
     log = reader(path, **options)
     log.meta.setdefault("format", fmt)
     log.meta.setdefault("source", os.fspath(path))
