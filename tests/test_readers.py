@@ -223,3 +223,15 @@ def test_imucal_csv_through_the_dispatcher():
     # first data row: 0,-0.6103515625,-0.30517578125,0.06103515625,10.3321142578125,... (gyro in deg/s)
     np.testing.assert_allclose(log.gyro[0], np.array([-0.6103515625, -0.30517578125, 0.06103515625]) * DEG)
     assert abs(log.rate - 102.4) < 1e-6 and log.meta["warnings"] == []
+
+
+def test_max_gap_reaches_every_reader(tmp_path):
+    t = np.r_[np.arange(500) * 0.01, 5.0 + 1.0 + np.arange(500) * 0.01]  # a 1.0 s dropout after row 500
+    rng = np.random.default_rng(0)
+    p = tmp_path / "dropout.npz"
+    np.savez(p, t=t, gyr=1e-3 * rng.standard_normal((1000, 3)),
+             acc=np.tile([0, 0, 9.81], (1000, 1)) + 0.01 * rng.standard_normal((1000, 3)))
+    with pytest.raises(InputError, match=r"row 501: gap of 1\.0\d+ s in the time stamps \(limit 0\.500 s\)"):
+        read_log(p)
+    log = quiet_read(p, max_gap=2.0)
+    assert log.meta["timing"]["gaps"] == [(501, pytest.approx(1.01))] and log.meta["timing"]["dropped"] == 100

@@ -35,8 +35,11 @@ def enu_to_ned(quat_enu):
     return np.where(q[..., :1] < 0, -q, q)
 
 
-def read_broad(path):
-    """Read one BROAD trial (``.hdf5``) into an :class:`ImuLog` with the optical truth (see module docstring)."""
+def read_broad(path, max_gap=None):
+    """Read one BROAD trial (``.hdf5``) into an :class:`ImuLog` with the optical truth (see module docstring).
+
+    ``max_gap`` (s) is passed to :meth:`ImuLog.validate` (BROAD trials are uniformly sampled).
+    """
     name = os.fspath(path)
     try:
         import h5py
@@ -70,5 +73,5 @@ def read_broad(path):
     meta = {"source": name, "format": "broad", "sampling_rate": rate, "trial": trial,
             "truth_note": "optical motion capture; quat converted from IMU->ENU to body->NED"}
     log = ImuLog(t, gyro, acc, mag, units={"gyro": "rad/s", "acc": "m/s^2", "mag": "uT"}, truth=truth, meta=meta)
-    log.meta["validation"] = log.validate(source=name)
+    log.meta["validation"] = log.validate(max_gap=max_gap, source=name)
     return log

@@ -19,8 +19,11 @@ def _first(d, names):
     return next((n for n in names if n in d), None)
 
 
-def read_npz(path, rate=None):
-    """Read an ``.npz`` archive into an :class:`ImuLog`; ``rate`` (Hz) if the archive has neither t nor rate."""
+def read_npz(path, rate=None, max_gap=None):
+    """Read an ``.npz`` archive into an :class:`ImuLog`; ``rate`` (Hz) if the archive has neither t nor rate.
+
+    ``max_gap`` (s): the longest accepted step between time stamps (default: see :meth:`ImuLog.validate`).
+    """
     name = os.fspath(path)
     try:
         data = np.load(name, allow_pickle=False)
@@ -43,5 +46,5 @@ def read_npz(path, rate=None):
             t = np.arange(len(gyro)) / float(r)
     log = ImuLog(t, gyro, acc, mag, units={"gyro": "rad/s", "acc": "m/s^2", "mag": "uT" if mag is not None else "arb"},
                  meta={"source": name, "format": "npz"})
-    log.meta["validation"] = log.validate(source=name)
+    log.meta["validation"] = log.validate(max_gap=max_gap, source=name)
     return log

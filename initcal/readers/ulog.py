@@ -82,8 +82,10 @@ def _gyro_calibration(params):
     }
 
 
-def read_ulog(path, multi_id=0):
+def read_ulog(path, multi_id=0, max_gap=None):
     """Read a PX4 ``.ulg`` file into an :class:`ImuLog` (see the module docstring for what and in which units).
+
+    ``max_gap`` (s): the longest accepted step between time stamps (default: see :meth:`ImuLog.validate`).
 
     Raises :class:`InputError` if the file is not a readable ULog or has no ``sensor_combined`` data.
     """
@@ -126,5 +128,5 @@ def read_ulog(path, multi_id=0):
         qa = np.column_stack([att.data[f"q[{i}]"] for i in range(4)]).astype(float)
         meta["px4_attitude"] = {"t": ta, "quat": qa, "frame": "body(FRD)->NED, scalar first; PX4's estimate"}
     log = ImuLog(t, gyro, acc, mag, units={"gyro": "rad/s", "acc": "m/s^2", "mag": "Gauss"}, meta=meta)
-    log.meta["validation"] = log.validate(source=name)
+    log.meta["validation"] = log.validate(max_gap=max_gap, source=name)
     return log
