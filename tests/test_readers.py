@@ -235,3 +235,14 @@ def test_max_gap_reaches_every_reader(tmp_path):
         read_log(p)
     log = quiet_read(p, max_gap=2.0)
     assert log.meta["timing"]["gaps"] == [(501, pytest.approx(1.01))] and log.meta["timing"]["dropped"] == 100
+
+
+def test_a_csv_with_another_extension_is_still_csv(tmp_path):
+    p = tmp_path / "log.txt"
+    p.write_text("t,gx,gy,gz,ax,ay,az\n" + "".join(f"{0.01 * i},0,0,0,0,0,9.81\n" for i in range(20)))
+    assert detect_format(p) == "csv"
+    assert len(quiet_read(p)) == 20
+    z = tmp_path / "zipped.csv"
+    z.write_bytes(b"PK\x03\x04" + b"\x00" * 40)  # a zip named .csv is read (and refused) as CSV, not as npz
+    with pytest.raises(InputError, match="zipped.csv: not a text CSV file"):
+        read_log(z)

@@ -6,17 +6,15 @@ rad/s, or raw counts with ``units["gyro"] == "counts"``; acc in m/s^2; mag in th
 ``units["mag"]``) and then :func:`initcal.readers.units.check` looks at it: implausible units and irregular
 sampling become warnings (``log.meta["warnings"]``, also issued through :mod:`warnings`).
 
-======== ============================== ===================================================================
-format   files                          reader
-======== ============================== ===================================================================
-csv      ``*.csv`` with any header      :func:`initcal.csvlog.read_csv` (``columns``, ``gyro_unit``, ...)
-fusion   x-io Fusion ``sensor_data.csv`` csv with :data:`FUSION_COLUMNS`, gyro deg/s, acc g, mag uT
-ulog     PX4 ``*.ulg``                  :func:`initcal.readers.ulog.read_ulog`
-broad    BROAD ``*.hdf5`` / ``*.h5``    :func:`initcal.readers.broad.read_broad` (alias ``hdf5``)
-npz      ``*.npz`` arrays (VQF data)    :func:`initcal.readers.npz.read_npz` (alias ``vqf``)
-imu_tk   imu_tk ``*.txt`` pair          ``initcal.readers.imu_tk`` (when installed)
-imucal   imucal / Ferraris ``*.csv``    ``initcal.readers.imucal`` (when installed)
-======== ============================== ===================================================================
+Formats (``format=`` name, what it reads, which reader):
+
+* ``csv``: any CSV header; :func:`initcal.csvlog.read_csv` (``columns``, ``gyro_unit``, ``acc_unit``, ...);
+* ``fusion``: the x-io Fusion ``sensor_data.csv``; csv with :data:`FUSION_COLUMNS`, gyro deg/s, acc g, mag uT;
+* ``ulog``: PX4 ``*.ulg``; :func:`initcal.readers.ulog.read_ulog` (alias ``px4``);
+* ``broad``: BROAD ``*.hdf5`` / ``*.h5``; :func:`initcal.readers.broad.read_broad` (alias ``hdf5``);
+* ``npz``: ``*.npz`` arrays such as the VQF test data; :func:`initcal.readers.npz.read_npz` (alias ``vqf``);
+* ``imu_tk``: the imu_tk text pair (``t x y z`` rows); :func:`initcal.readers.imu_tk.read_imu_tk`;
+* ``imucal``: imucal's Ferraris CSVs; :func:`initcal.readers.imucal.read_imucal`.
 """
 from __future__ import annotations
 
@@ -38,12 +36,14 @@ FUSION_COLUMNS = {
 FORMATS = ("csv", "fusion", "ulog", "broad", "npz", "imu_tk", "imucal")
 ALIASES = {"hdf5": "broad", "h5": "broad", "vqf": "npz", "px4": "ulog", "ulg": "ulog", "imu-tk": "imu_tk",
            "ferraris": "imucal"}
-_EXTENSIONS = {".ulg": "ulog", ".hdf5": "broad", ".h5": "broad", ".npz": "npz", ".txt": "imu_tk"}
+_EXTENSIONS = {".ulg": "ulog", ".hdf5": "broad", ".h5": "broad", ".npz": "npz"}
 _MAGIC = ((b"ULog", "ulog"), (b"\x89HDF", "broad"), (b"PK\x03\x04", "npz"))
 
 
 def detect_format(path):
-    """The format name of ``path`` from its extension, then its first line or bytes (``"csv"`` by default)."""
+    """The format name of ``path``: ``.ulg``, ``.hdf5``/``.h5`` and ``.npz`` by extension; otherwise the first
+    bytes (ULog, HDF5 or zip magic, except for ``.csv``/``.txt`` files) and then the header line: the x-io
+    Fusion header, an imucal header, four whitespace-separated numbers (imu_tk) or ``"csv"``."""
     ext = os.path.splitext(os.fspath(path))[1].lower()
     if ext in _EXTENSIONS:
         return _EXTENSIONS[ext]
@@ -52,16 +52,17 @@ def detect_format(path):
             head = fh.read(4096)
     except OSError as exc:
         raise InputError(f"{os.fspath(path)}: cannot read: {exc.strerror or exc}") from None
-    for magic, fmt in _MAGIC:
-        if head.startswith(magic):
-            return fmt
+    if ext not in (".csv", ".txt"):
+        for magic, fmt in _MAGIC:
+            if head.startswith(magic):
+                return fmt
     first = head.decode("utf-8-sig", "replace").split("\n", 1)[0].strip()
     if "Gyroscope X (deg/s)" in first and "Time (s)" in first:
         return "fusion"
     cells = [c.strip() for c in first.split(",")]
     if cells[:2] in (["n_samples", "gyr_x"], ["part", "samples"]) or ("gyr_x" in cells and "acc_x" in cells):
         return "imucal"
-    if first and all(_is_number(c) for c in first.split()) and len(first.split()) == 4:
+    if first and len(first.split()) == 4 and all(_is_number(c) for c in first.split()):
         return "imu_tk"
     return "csv"
 
