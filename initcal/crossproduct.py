@@ -42,7 +42,11 @@ class CrossProductConfig:
     weighted: weights from the noise measured in the rest windows (else ordinary least squares);
     nominal_scale: rough gyro output per rad/s (1 for rad/s, 57.3 for deg/s, ~4800 for some 16-bit
     sensors' counts); only used to describe rotations before the solve;
-    segmentation: the rest detector's knobs; limits: when to refuse (see :class:`ObservabilityLimits`).
+    segmentation: the rest detector's knobs; limits: when to refuse (see :class:`ObservabilityLimits`);
+    motion_reference: the reference vector *during* a rotation: "measured" (the accelerometer, the paper) or
+    "propagated" (:func:`propagated_references`: the rest end points carried through the rotation by the gyro
+    with the previous solution, re-solved ``reference_iterations`` times), which keeps the linear acceleration
+    of a hand-held rotation out of the regressors.
     """
 
     form: str = "integral"
@@ -53,6 +57,8 @@ class CrossProductConfig:
     nominal_scale: float = 1.0
     segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
     limits: ObservabilityLimits = field(default_factory=ObservabilityLimits)
+    motion_reference: str = "measured"
+    reference_iterations: int = 3
 
     @classmethod
     def paper(cls, **kw):
@@ -143,6 +149,35 @@ def _ranges(idx):
         if i is not None:
             start = prev = i
     return ", ".join(out)
+
+
+def propagated_references(log: ImuLog, seg: Segmentation, refs, theta, use_rest=True):
+    """Reference vectors with each rotation's samples replaced by the gyro-propagated end points.
+
+    With ``omega = M raw + c`` from ``theta``, the measured start direction r1 is carried forward and the end
+    direction r2 backward through the rotation (exact quaternion steps of the trapezoid-averaged rate), and the
+    two are blended linearly in time: ``r(t) = (1 - s) R(t)^T r1 + s R(t)^T R(T) r2``, ``s = (t - t1)/(t2 - t1)``.
+    An accelerometer moved by hand also measures the hand's acceleration (about 0.1-0.3 m/s^2 in the imu_tk
+    session), which enters the regressors ``kron([r]x, raw^T)`` and biases the scale factors by ~1 %; the
+    propagated vector does not.  Samples outside rotations are unchanged.
+    """
+    M, c = theta[:9].reshape(3, 3), theta[9:]
+    omega = log.gyro @ M.T + c
+    dt = np.diff(log.t)
+    out = {}
+    for name, r in refs.items():
+        r = r.copy()
+        for rot in seg.rotations:
+            r1, _, r2, _ = end_points(refs[name], rot, use_rest, seg.config.margin)
+            w = 0.5 * (omega[rot.start : rot.stop] + omega[rot.start + 1 : rot.stop + 1])
+            q = qt.integrate(np.array([1.0, 0.0, 0.0, 0.0]), w, dt[rot.start : rot.stop])
+            fwd = qt.rotate_inverse(q, r1)
+            bwd = qt.rotate_inverse(q, qt.rotate(q[-1], r2))
+            tt = log.t[rot.start : rot.stop + 1]
+            s = ((tt - tt[0]) / (tt[-1] - tt[0]))[:, None]
+            r[rot.start : rot.stop + 1] = (1 - s) * fwd + s * bwd
+        out[name] = r
+    return out
 
 
 def build_system(log: ImuLog, seg: Segmentation, cfg: CrossProductConfig, refs, M_scale=1.0):
@@ -241,14 +276,22 @@ def calibrate(log: ImuLog, config: CrossProductConfig | None = None, segmentatio
     # first pass unweighted to learn the scale that converts gyro noise to rad/s; second pass weighted
     A, y, sigma = build_system(log, seg, cfg, refs, M_scale=1.0 / cfg.nominal_scale)
     theta, Aw, e = _solve(A, y, sigma, False)
+    M_scale = 1.0 / cfg.nominal_scale
     if cfg.weighted:
         M_scale = float(np.mean(np.abs(np.diag(theta[:9].reshape(3, 3))))) or 1.0 / cfg.nominal_scale
         A, y, sigma = build_system(log, seg, cfg, refs, M_scale=M_scale)
         theta, Aw, e = _solve(A, y, sigma, True)
+    if cfg.motion_reference not in ("measured", "propagated"):
+        raise ValueError(f"unknown motion_reference {cfg.motion_reference!r}; use 'measured' or 'propagated'")
+    for _ in range(cfg.reference_iterations if cfg.motion_reference == "propagated" else 0):
+        A, y, sigma = build_system(log, seg, cfg, propagated_references(log, seg, refs, theta, cfg.use_rest),
+                                   M_scale=M_scale)
+        theta, Aw, e = _solve(A, y, sigma, cfg.weighted)
     method = "vector-aided" if "magnetic" in cfg.references else "cross-product"
     extra = {
         "form": cfg.form, "references": list(cfg.references), "use_rest": cfg.use_rest,
         "bias_equations": cfg.bias_equations, "weighted": cfg.weighted, "rotations_used": len(seg.rotations),
+        "motion_reference": cfg.motion_reference,
         "segmentation": seg.to_dict(log.t), **notes,
     }
     return finish(theta, Aw, e, method, log.units.get("gyro", "rad/s"), cfg.limits, reasons, extra)
