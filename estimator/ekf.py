@@ -51,7 +51,10 @@ vec(D), b]``; ``P`` is the covariance of the error state above; ``F`` and ``Q`` 
 prediction (recomputed each sample from ``noise``), ``R``, ``y``, ``S``, ``SI``, ``K``, ``z`` those of the last
 update (``z`` is the world-frame averaged measurement); ``x_prior``/``P_prior`` after the last prediction,
 ``x_post``/``P_post`` after the last update; ``log_likelihood`` and ``mahalanobis`` refer to the last update.
-:meth:`predict`, :meth:`update` and :meth:`step` are the pure-Python, per-sample reference path;
+``filterpy.common.Saver`` records it; since the stacked measurement's size varies between updates (3 for
+the accelerometer, 3 or 1 for the magnetometer, or both), pass ``ignore=("y", "z", "S", "SI", "K", "R")``
+and ``skip_private=True`` before ``Saver.to_array()``.  :meth:`predict`, :meth:`update` and :meth:`step`
+are the pure-Python, per-sample reference path;
 :meth:`run` is the fast batch runner (:mod:`estimator.runner`), tested to agree with it.
 """
 from __future__ import annotations
