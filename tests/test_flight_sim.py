@@ -9,7 +9,7 @@ from sim.flight import FlightConfig, flight_trajectory, random_calibration, simu
 def test_attitude_is_the_zero_order_hold_integral_of_the_rate():
     tr = flight_trajectory(FlightConfig(duration=30.0), rng=1)
     q = qt.integrate(tr.quat[0], tr.omega[1:], np.diff(tr.t))
-    assert np.max(qt.angle_between(q, tr.quat)) < 1e-12
+    np.testing.assert_allclose(q, tr.quat, atol=1e-12)
     assert len(tr.t) == 3001 and tr.t[-1] == pytest.approx(30.0)
 
 
@@ -37,6 +37,6 @@ def test_simulated_log_has_truth_and_the_stated_noise():
     truth = random_calibration(np.random.default_rng(4), 0.01, 0.01)
     log = simulate_flight(FlightConfig(duration=30.0), truth=truth, rng=5, gyro_noise=5e-4, bias_rw=0.0)
     assert log.meta["true_calibration"] is truth and log.mag is not None
-    resid = log.gyro - truth.distort(log.truth["omega"])
-    np.testing.assert_allclose(resid.mean(0), truth.bias, atol=3 * 5e-3 / np.sqrt(len(log)) * 2)
+    resid = log.gyro - truth.distort(log.truth["omega"])  # raw = D omega + b + noise
+    np.testing.assert_allclose(resid.mean(0), 0.0, atol=4 * 5e-3 / np.sqrt(len(log)))
     np.testing.assert_allclose(resid.std(0), 5e-4 * np.sqrt(100.0), rtol=0.05)
