@@ -27,6 +27,7 @@ from . import quaternion as qt
 from .diagnostics import ObservabilityLimits, finish
 from .errors import InputError, UnobservableError
 from .imulog import ImuLog
+from .model import PARAMETER_NAMES
 from .references import reference_vectors
 from .segmentation import Segmentation, SegmentationConfig, rest_mean, segment
 
@@ -117,10 +118,13 @@ def rotation_reasons(seg: Segmentation, references):
     full = [i + 1 for i, r in enumerate(seg.rotations) if r.is_full_turn(cfg)]
     reasons = []
     if full:
-        reasons.append(
-            f"rotations {_ranges(full)} are full turns (about 360 deg): over a full turn the integral of the "
-            "reference vanishes, so the matrix is not separable from the bias"
-        )
+        text = (f"rotations {_ranges(full)} are full turns (about 360 deg): over a full turn the integral of the "
+                "reference vanishes, so the matrix is not separable from the bias")
+        about = [i for i in full if all(seg.rotations[i - 1].useless_for(ref, cfg) for ref in references)]
+        if about:
+            text += (f"; {_ranges(about)} also turn about the {' and '.join(references)} vector (it did not move), "
+                     "so they carry no information on the gyro matrix with that reference, whatever their angle")
+        reasons.append(text)
     for ref in references:
         about = [i + 1 for i, r in enumerate(seg.rotations) if r.useless_for(ref, cfg) and not r.is_full_turn(cfg)]
         if about:
@@ -294,4 +298,11 @@ def calibrate(log: ImuLog, config: CrossProductConfig | None = None, segmentatio
         "motion_reference": cfg.motion_reference,
         "segmentation": seg.to_dict(log.t), **notes,
     }
-    return finish(theta, Aw, e, method, log.units.get("gyro", "rad/s"), cfg.limits, reasons, extra)
+    try:
+        return finish(theta, Aw, e, method, log.units.get("gyro", "rad/s"), cfg.limits, reasons, extra)
+    except ValueError as exc:  # e.g. a singular matrix: the data fit a degenerate solution (M ~ 0)
+        raise UnobservableError(
+            f"the motion does not determine the calibration: the least-squares solution is degenerate ({exc})"
+            + "".join("\n  - " + r for r in reasons),
+            list(PARAMETER_NAMES), reasons,
+        ) from None
