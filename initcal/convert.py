@@ -75,24 +75,34 @@ def _jacobian(fun, x, floor):
     return np.column_stack(cols)
 
 
-def _steps_floor(theta):
-    """Step floors for a 12-vector (D row-major, b): a fraction of the D block's size for every entry."""
-    scale = max(float(np.abs(theta[:9]).max()), 1e-300)
-    return np.full(len(theta), scale)
+def _floor(v, blocks):
+    """Step floors for a parameter vector made of ``blocks``: (size, kind) pairs in order.
+
+    kind "unit": a dimensionless block of order 1 (misalignment, rotation): floor 1; "scale": a block of one
+    magnitude (D, K, sensitivity, M): floor = its largest entry; "bias": enters linearly, floor = max(its
+    largest entry, 1).  Per-block floors keep each step proportionate when blocks differ by 1e8 (counts).
+    """
+    v = np.asarray(v, dtype=float)
+    out, i = np.empty(len(v)), 0
+    for size, kind in blocks:
+        part = np.abs(v[i : i + size])
+        big = float(part.max()) if size else 0.0
+        out[i : i + size] = {"unit": 1.0, "scale": big or 1.0, "bias": max(big, 1.0)}[kind]
+        i += size
+    return out
 
 
-def _propagate(fun, x, cov, floor=None):
+_THETA = ((9, "scale"), (3, "bias"))
+
+
+def _propagate(fun, x, cov, blocks=_THETA):
+    """First-order covariance ``J cov J^T`` of ``fun(x)`` (None when ``cov`` is None)."""
     if cov is None:
         return None
     x = np.asarray(x, dtype=float)
-    J = _jacobian(fun, x, _steps_floor(x) if floor is None else floor)
+    J = _jacobian(fun, x, _floor(x, blocks))
     out = J @ np.asarray(cov, dtype=float) @ J.T
     return 0.5 * (out + out.T)
-
-
-def _vec_floor(v):
-    """Step floors for a tool parameter vector: its own largest magnitude (entries may be exactly zero)."""
-    return np.full(len(v), max(float(np.abs(v).max()), 1e-300))
 
 
 def with_raw_unit(cal: GyroCalibration, unit: str) -> GyroCalibration:
@@ -262,7 +272,7 @@ def from_imu_tk(p: ImuTkCalibration, method="imu_tk") -> GyroCalibration:
     v = p.vector()
     theta = _theta_from_imu_tk(v)
     # the diagonal of T is fixed at 1 by imu_tk: only the 6 off-diagonal terms are parameters
-    cov = _propagate(_theta_from_imu_tk, v, p.covariance, _vec_floor(v))
+    cov = _propagate(_theta_from_imu_tk, v, p.covariance, ((6, "unit"), (3, "scale"), (3, "bias")))
     return GyroCalibration(theta[:9].reshape(3, 3), theta[9:], cov, unit=p.unit, method=method)
 
 
@@ -376,7 +386,7 @@ def from_imucal(p: ImucalCalibration, calibrated_acc=None, method="imucal") -> G
     """
     v = p.vector()
     theta = _theta_from_imucal(v)
-    cov = _propagate(_theta_from_imucal, v, p.covariance, _vec_floor(v))
+    cov = _propagate(_theta_from_imucal, v, p.covariance, ((3, "scale"), (9, "unit"), (3, "bias")))
     diag = {}
     if calibrated_acc is not None:
         theta[9:] += p.K_ga @ np.asarray(calibrated_acc, dtype=float)
@@ -491,7 +501,7 @@ def from_kalibr(p: KalibrCalibration, method="kalibr") -> GyroCalibration:
     """``D = M @ C_gyro_i``, ``b = p.bias`` (zero unless given), raw in rad/s; ``A`` is dropped (noted)."""
     v = p.vector()
     theta = _theta_from_kalibr(v)
-    cov = _propagate(_theta_from_kalibr, v, p.covariance, _vec_floor(v))
+    cov = _propagate(_theta_from_kalibr, v, p.covariance, ((9, "scale"), (9, "unit"), (3, "bias")))
     diag = {"dropped": ["Kalibr A (gyro g-sensitivity) dropped: gyrocal's model has none"]} if np.any(p.A != 0) else {}
     return GyroCalibration(theta[:9].reshape(3, 3), theta[9:], cov, unit="rad/s", method=method, diagnostics=diag)
 
@@ -572,7 +582,7 @@ def from_fusion(p: FusionCalibration, method="fusion") -> GyroCalibration:
     """``D = inv(misalignment @ diag(sensitivity) * pi/180)``, ``b = offset``."""
     v = p.vector()
     theta = _theta_from_fusion(v)
-    cov = _propagate(_theta_from_fusion, v, p.covariance, _vec_floor(v))
+    cov = _propagate(_theta_from_fusion, v, p.covariance, ((9, "unit"), (3, "scale"), (3, "bias")))
     return GyroCalibration(theta[:9].reshape(3, 3), theta[9:], cov, unit=p.unit, method=method)
 
 
@@ -661,7 +671,7 @@ def from_px4(p: Px4Calibration, method="px4") -> GyroCalibration:
     theta = fun(v)
     cov = None
     if p.covariance is not None:
-        J = _jacobian(fun, v, np.full(6, 1.0))
+        J = _jacobian(fun, v, _floor(v, ((3, "bias"), (3, "scale"))))
         cov = J @ p.covariance @ J.T
     return GyroCalibration(theta[:9].reshape(3, 3), theta[9:], cov, unit="rad/s", method=method)
 
