@@ -23,10 +23,12 @@ class NoiseConfig:
     chi2_gate: innovation chi-square gate probability (e.g. 0.999) applied to both updates;
     gravity: |g|, m/s^2;
     robust_loss: the smoother's loss on accelerometer and magnetometer residuals, "cauchy" (redescending:
-    linear acceleration and magnetic disturbances far beyond the scale lose their influence) or "huber"
-    (pseudo-Huber: bounded influence);
+    linear acceleration and magnetic disturbances far beyond the scale lose their influence), "huber"
+    (pseudo-Huber: bounded influence) or "none" (least squares);
     acc_robust: scale of that loss for the accelerometer residuals, in standard deviations;
-    mag_robust: the same for the magnetometer residuals.
+    mag_robust: the same for the magnetometer residuals;
+    robust_refit: after the robust solve, drop the knots whose residual fails the chi-square gate
+    (``chi2_gate``) and refit the others by plain least squares (full weight for the inliers).
     """
 
     gyro_noise: float = 5e-4
@@ -41,3 +43,4 @@ class NoiseConfig:
     robust_loss: str = "cauchy"
     acc_robust: float = 3.0
     mag_robust: float = 3.0
+    robust_refit: bool = True

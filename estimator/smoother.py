@@ -61,6 +61,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
 
 from initcal import quaternion as qt
 from initcal.errors import GyrocalError, InputError
@@ -204,13 +205,18 @@ def _spread(q_knots, dq, sub, knots, t, step):
     return qt.normalize(out)
 
 
-def _window_mean(x, knots, half):
-    """Mean of the rows of x within ``[k - half, k + half]`` samples of each knot; returns (mean, count)."""
+def _window_mean(x, knots, ok=None):
+    """Mean of the rows of x over each knot's window (the samples nearer to that knot than to its neighbours:
+    the windows tile the log without overlap), over the samples where ``ok`` (default all); returns
+    (mean, count), the mean 0 where the count is 0."""
     n = len(x)
-    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
-    lo = np.clip(knots - half, 0, n)
-    hi = np.clip(knots + half + 1, 0, n)
-    return (c[hi] - c[lo]) / (hi - lo)[:, None], (hi - lo)
+    ok = np.ones(n, bool) if ok is None else np.asarray(ok, bool)
+    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(np.where(ok[:, None], x, 0.0), axis=0)])
+    cn = np.concatenate([[0], np.cumsum(ok)])
+    edges = np.concatenate([[0], (knots[:-1] + knots[1:] + 1) // 2, [n]])
+    lo, hi = edges[:-1], edges[1:]
+    cnt = cn[hi] - cn[lo]
+    return (c[hi] - c[lo]) / np.maximum(cnt, 1)[:, None], cnt
 
 
 def _initial_attitude(log, dq, knots, step, g_dir_gain_tau, field_ned):
@@ -235,10 +241,9 @@ def _initial_attitude(log, dq, knots, step, g_dir_gain_tau, field_ned):
         rot, _ = Rotation.align_vectors([_UP], [a0])
     q = qt.from_rotation(rot)
     K = len(knots)
-    half = step // 2
-    a_k, _ = _window_mean(log.acc, knots, half)
+    a_k, _ = _window_mean(log.acc, knots)
     a_k = a_k / np.linalg.norm(a_k, axis=1, keepdims=True)
-    m_k = _window_mean(log.mag, knots, half)[0] if log.has_mag else None
+    m_k = _window_mean(log.mag, knots)[0] if log.has_mag else None
     alpha = 1.0 - np.exp(-np.diff(t[knots]) / g_dir_gain_tau)
     ref_heading = np.arctan2(ref[1], ref[0]) if ref is not None else 0.0
     # scalar loop (plain floats: ~20x faster than numpy calls on 3-vectors)
@@ -304,8 +309,9 @@ def _sx_rotT(q, v):
     return (w * w - ca.dot(u, u)) * v + 2 * ca.dot(u, v) * u - 2 * w * ca.cross(u, v)
 
 
-#: layout of the per-interval parameter column: A = qbar_k^* qbar_{k+1} (4), B = dQ_k^* (4), J (36), weight (1)
-_NPG = 45
+#: layout of the per-interval parameter column: A = qbar_k^* qbar_{k+1} (4), B = dQ_k^* (4), J (36),
+#: whitening matrix (9, row-major)
+_NPG = 53
 #: per-knot parameter column: F = Rbar_k^T row-major (9), abar (3), w_a (1), mbar (3), w_m (1)
 _NPM = 17
 _SOLVER_CACHE: dict = {}
@@ -326,6 +332,11 @@ def _irls_weight(s, c, loss):
     return 1.0 / (1.0 + s / c**2) if loss == "cauchy" else 1.0 / np.sqrt(1.0 + s / c**2)
 
 
+def _loss(s, c, lam, loss):
+    """``lam * rho(s) + (1 - lam) * s``: the robust loss (lam = 1) or plain least squares (lam = 0)."""
+    return lam * _rho(s, c, loss) + (1 - lam) * s
+
+
 def _functions(loss):
     """Local residual functions and their local exact and Gauss-Newton Hessians (SX).
 
@@ -334,28 +345,29 @@ def _functions(loss):
     """
     d0, d1, dth = ca.SX.sym("d0", 3), ca.SX.sym("d1", 3), ca.SX.sym("dth", 12)
     pg = ca.SX.sym("pg", _NPG)
-    A, B, J, wg = pg[0:4], pg[4:8], ca.reshape(pg[8:44], 12, 3).T, pg[44]
+    A, B, J, Wg = pg[0:4], pg[4:8], ca.reshape(pg[8:44], 12, 3).T, ca.reshape(pg[44:53], 3, 3).T
     e = _sx_qmul(_sx_qmul(_sx_qmul(_sx_qmul(_sx_conj(_sx_chart(J @ dth)), B), _sx_conj(_sx_chart(d0))), A),
                  _sx_chart(d1))
-    rg = wg * 2 * e[1:4]
+    rg = Wg @ (2 * e[1:4])
     zg = ca.vertcat(d0, d1, dth)
     Jg = ca.jacobian(rg, zg)
     fg = ca.Function("gyro_res", [d0, d1, dth, pg], [rg])
     hg = (ca.Function("gyro_hess", [d0, d1, dth, pg], [ca.densify(ca.hessian(0.5 * ca.sumsqr(rg), zg)[0])]),
           ca.Function("gyro_gn", [d0, d1, dth, pg], [ca.densify(Jg.T @ Jg)]))
 
-    d, m, g, c = ca.SX.sym("d", 3), ca.SX.sym("m", 3), ca.SX.sym("g"), ca.SX.sym("c", 2)
+    d, m, g, c = ca.SX.sym("d", 3), ca.SX.sym("m", 3), ca.SX.sym("g"), ca.SX.sym("c", 3)
     pm = ca.SX.sym("pm", _NPM)
     F = ca.reshape(pm[0:9], 3, 3).T
     qd = _sx_chart(d)
     ra = pm[12] * (pm[9:12] - _sx_rotT(qd, F @ ca.vertcat(0, 0, -g)))
     rm = pm[16] * (pm[13:16] - _sx_rotT(qd, F @ m))
     sa, sm = ca.sumsqr(ra), ca.sumsqr(rm)
-    cost = 0.5 * (_rho(sa, c[0], loss) + _rho(sm, c[1], loss))
+    cost = 0.5 * (_loss(sa, c[0], c[2], loss) + _loss(sm, c[1], c[2], loss))
     zm = ca.vertcat(d, m)
     Ja, Jm = ca.jacobian(ra, zm), ca.jacobian(rm, zm)
     sym = ca.SX.sym("s")
-    drho = [ca.substitute(ca.jacobian(_rho(sym, ci, loss), sym), sym, si) for ci, si in ((c[0], sa), (c[1], sm))]
+    drho = [ca.substitute(ca.jacobian(_loss(sym, ci, c[2], loss), sym), sym, si)
+            for ci, si in ((c[0], sa), (c[1], sm))]
     wa, wm = drho
     fm = ca.Function("meas_res", [d, m, g, c, pm], [ra, rm, cost])
     hm = (ca.Function("meas_hess", [d, m, g, c, pm], [ca.densify(ca.hessian(cost, zm)[0])]),
@@ -371,7 +383,7 @@ def _assembly(K):
     Gg = np.hstack([3 * k[:, None] + np.arange(6), np.broadcast_to(3 * K + np.arange(12), (K - 1, 12))])
     k = np.arange(K)
     Gm = np.hstack([3 * k[:, None] + np.arange(3), np.broadcast_to(3 * K + 12 + np.arange(3), (K, 3))])
-    blocks = [Gg, Gm, (3 * K + np.arange(12))[None, :], np.arange(3)[None, :]]
+    blocks = [Gg, Gm, np.r_[0:3, 3 * K: 3 * K + 12][None, :], np.arange(3)[None, :]]
     rows, cols, pos = [], [], []
     offset = 0
     for G in blocks:
@@ -402,24 +414,24 @@ def _build(n_knots, max_iter, tol, loss):
     fg, hg, fm, hm = _functions(loss)
     K = n_knots
     X = ca.MX.sym("x", 3 * K + 15)
-    P = ca.MX.sym("p", _NPG * (K - 1) + _NPM * K + 12 + 144 + 3 + 1 + 1 + 2)
+    P = ca.MX.sym("p", _NPG * (K - 1) + _NPM * K + 15 + 225 + 3 + 1 + 1 + 3)
     dl = ca.reshape(X[: 3 * K], 3, K)
     dth = X[3 * K: 3 * K + 12]
     m = X[3 * K + 12:]
     o = 0
     PG = ca.reshape(P[o: o + _NPG * (K - 1)], _NPG, K - 1); o += _NPG * (K - 1)
     PM = ca.reshape(P[o: o + _NPM * K], _NPM, K); o += _NPM * K
-    e0 = P[o: o + 12]; o += 12
-    W = ca.reshape(P[o: o + 144], 12, 12); o += 144
+    e0 = P[o: o + 15]; o += 15
+    W = ca.reshape(P[o: o + 225], 15, 15); o += 225
     gauge_u = P[o: o + 3]; o += 3
     gauge_w = P[o]; o += 1
     grav = P[o]; o += 1
-    c = P[o: o + 2]
+    c = P[o: o + 3]
     gargs = (dl[:, :-1], dl[:, 1:], dth, PG)
     margs = (dl, m, grav, c, PM)
     rg = fg.map(K - 1)(*gargs)
     ra, rm, cm = fm.map(K)(*margs)
-    rp = W @ (e0 + dth)
+    rp = W @ (e0 + ca.vertcat(dl[:, 0], dth))
     rgauge = gauge_w * ca.dot(gauge_u, dl[:, 0])
     f = 0.5 * (ca.sumsqr(rg) + ca.sumsqr(rp) + rgauge ** 2) + ca.sum2(cm)
     # exact Hessian, assembled from the local Hessians (CasADi's own MX Hessian of the mapped graph is
@@ -459,32 +471,50 @@ def _build(n_knots, max_iter, tol, loss):
 
 
 # --------------------------------------------------------------------------------------------------
-def _prior_weight(cov):
-    """Upper-triangular W with W^T W = inv(cov)."""
-    info = np.linalg.inv(cov)
+def _prior_weight(info):
+    """A square root W (W^T W = info) of a positive semi-definite information matrix."""
     info = 0.5 * (info + info.T)
-    return np.linalg.cholesky(info).T
+    lam, V = np.linalg.eigh(info)
+    return np.sqrt(np.clip(lam, 0.0, None))[:, None] * V.T
 
 
-def _solve_window(log, prior, cfg, q_init, knots, step, field_ned, max_iter, tol, max_outer):
+def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, step, field_ned, max_iter, tol,
+                  max_outer, lin_theta=None):
+    """One window.  Prior: information ``info_prior`` (15x15) of (attitude at the first knot as a perturbation
+    of ``q0_prior``, theta) about (q0_prior, theta_prior); the attitude block is zero for the first window.
+    Returns the solution and the marginal information of (attitude at the last knot, theta)."""
     t = log.t
     K = len(knots)
     if K < 3:
         raise InputError(f"log: {len(t)} samples give only {K} knots; the smoother needs at least 3")
-    theta_prior = prior.vector
-    cov = prior.covariance
-    if cov is None:
-        cov = np.diag([BROAD_PRIOR_STD[0] ** 2] * 9 + [BROAD_PRIOR_STD[1] ** 2] * 3)
-    W = _prior_weight(cov)
-    theta = theta_prior.copy()
+    W = _prior_weight(info_prior)
+    # first linearisation point: the initial trajectory's calibration (the EKF's) or the prior mean
+    theta = theta_prior.copy() if lin_theta is None else np.asarray(lin_theta, float).copy()
     qbar = qt.normalize(q_init)
+    if q0_prior is not None:
+        # continue the previous window: rotate the initial trajectory onto its last attitude
+        qbar = qt.normalize(qt.multiply(qt.multiply(q0_prior, qt.conjugate(qbar[0])), qbar))
     has_mag = log.has_mag
     field_fixed = field_ned is not None or not has_mag
     m = np.zeros(3) if not has_mag else (np.asarray(field_ned, float) if field_ned is not None else None)
-    solver, res_fun, gn_fun = _build(K, max_iter, tol, cfg.robust_loss)
-    half = step // 2
+    if cfg.robust_loss not in ("cauchy", "huber", "none"):
+        raise ValueError(f"unknown robust loss {cfg.robust_loss!r}; use 'cauchy', 'huber' or 'none'")
+    solver, res_fun, gn_fun = _build(K, max_iter, tol, "cauchy" if cfg.robust_loss == "none" else cfg.robust_loss)
     dts = np.diff(t[knots])
     stats = {"iterations": 0, "outer": 0, "status": None, "n_knots": K, "ipopt_time": 0.0}
+    # the EKF's norm gates on the samples (|a| against g, |m| against the reference field's magnitude)
+    acc_ok = np.abs(np.linalg.norm(log.acc, axis=1) - cfg.gravity) < cfg.acc_gate
+    mag_ok = None
+    if has_mag:
+        m_norm = np.linalg.norm(log.mag, axis=1)
+        mref = float(np.linalg.norm(field_ned)) if field_ned is not None else float(np.median(m_norm))
+        mag_ok = np.abs(m_norm - mref) < cfg.mag_gate_rel * mref
+    # robust pass first (lam = 1); with robust_refit, its chi-square outliers are then dropped and the
+    # inliers refitted by plain least squares (lam = 0) in the following relinearisations
+    lam = 0.0 if cfg.robust_loss == "none" else 1.0
+    inl_a, inl_m = np.ones(K), np.ones(K)
+    chi2_3 = float(chi2.ppf(cfg.chi2_gate, 3))
+    loss = "cauchy" if cfg.robust_loss == "none" else cfg.robust_loss
     for outer in range(max_outer):
         D, b = theta[:9].reshape(3, 3), theta[9:]
         dq, jac, sub = preintegrate(t, log.gyro, D, b, knots, step)
@@ -492,24 +522,32 @@ def _solve_window(log, prior, cfg, q_init, knots, step, field_ned, max_iter, tol
         # sign continuity of consecutive nominal knots with the prediction
         A = qt.multiply(qt.conjugate(qbar[:-1]), qbar[1:])
         A = np.where((np.sum(A * dq, axis=1) < 0)[:, None], -A, A)
-        wg = 1.0 / (cfg.gyro_noise * np.sqrt(dts))
-        PG = np.hstack([A, qt.conjugate(dq), jac.reshape(-1, 36), wg[:, None]])
+        # the gyro noise is white in the output unit: the rate error inv(D) n is whitened by D / sigma
+        Wg = D[None] / (cfg.gyro_noise * np.sqrt(dts))[:, None, None]
+        PG = np.hstack([A, qt.conjugate(dq), jac.reshape(-1, 36), Wg.reshape(-1, 9)])
         Rbar = qt.to_matrix(qbar)
-        a_w, n_a = _window_mean(qt.rotate(qs, log.acc), knots, half)
+        a_w, n_a = _window_mean(qt.rotate(qs, log.acc), knots, acc_ok)
         abar = np.einsum("kji,kj->ki", Rbar, a_w)
-        PMc = [Rbar.transpose(0, 2, 1).reshape(-1, 9), abar, (np.sqrt(n_a) / cfg.acc_noise)[:, None]]
+        w_a = np.sqrt(n_a) / cfg.acc_noise
         if has_mag:
-            m_w, n_m = _window_mean(qt.rotate(qs, log.mag), knots, half)
+            m_w, n_m = _window_mean(qt.rotate(qs, log.mag), knots, mag_ok)
             if m is None:
-                m = m_w.mean(axis=0)
-            PMc += [np.einsum("kji,kj->ki", Rbar, m_w), (np.sqrt(n_m) / cfg.mag_noise)[:, None]]
+                m = m_w[n_m > 0].mean(axis=0)
+            mbar, w_m = np.einsum("kji,kj->ki", Rbar, m_w), np.sqrt(n_m) / cfg.mag_noise
         else:
-            PMc += [np.zeros((K, 3)), np.zeros((K, 1))]
-        PM = np.hstack(PMc)
+            mbar, w_m = np.zeros((K, 3)), np.zeros(K)
         gauge_u = Rbar[0].T @ np.array([0.0, 0.0, 1.0])
-        gauge_w = 0.0 if field_ned is not None and has_mag else 1e4
-        p = np.concatenate([PG.ravel(), PM.ravel(), theta - theta_prior, W.T.ravel(), gauge_u, [gauge_w],
-                            [cfg.gravity], [cfg.acc_robust, cfg.mag_robust]])
+        gauge_w = 0.0 if (field_ned is not None and has_mag) or q0_prior is not None else 1e4
+        e0 = np.concatenate([np.zeros(3) if q0_prior is None else
+                             -_chart_inv(qt.multiply(qt.conjugate(qbar[0]), q0_prior)), theta - theta_prior])
+
+        def params(mask_a, mask_m, lam_):
+            PM = np.hstack([Rbar.transpose(0, 2, 1).reshape(-1, 9), abar, (w_a * mask_a)[:, None],
+                            mbar, (w_m * mask_m)[:, None]])
+            return np.concatenate([PG.ravel(), PM.ravel(), e0, W.T.ravel(), gauge_u,
+                                   [gauge_w], [cfg.gravity], [cfg.acc_robust, cfg.mag_robust, lam_]])
+
+        p = params(inl_a, inl_m, lam)
         x0 = np.concatenate([np.zeros(3 * K + 12), m])
         lbx = np.full(3 * K + 15, -np.inf)
         ubx = np.full(3 * K + 15, np.inf)
@@ -537,6 +575,13 @@ def _solve_window(log, prior, cfg, q_init, knots, step, field_ned, max_iter, tol
         stats["last_step"] = float(max(np.abs(dth).max(), np.abs(delta).max()))
         stats.setdefault("steps", []).append((int(st.get("iter_count", 0)), float(np.abs(dth).max()),
                                               float(np.abs(delta).max())))
+        if lam == 1.0 and cfg.robust_refit:
+            # chi-square gate on the robust solution's residuals (unmasked), then least squares on the inliers
+            _, ra0, rm0 = (np.asarray(v).T for v in res_fun(x, params(np.ones(K), np.ones(K), lam)))
+            inl_a = (np.sum(ra0**2, axis=1) < chi2_3).astype(float)
+            inl_m = (np.sum(rm0**2, axis=1) < chi2_3).astype(float)
+            lam = 0.0
+            continue
         if np.abs(dth).max() < 1e-6 and np.abs(delta).max() < 1e-5:
             break
     else:
@@ -544,25 +589,26 @@ def _solve_window(log, prior, cfg, q_init, knots, step, field_ned, max_iter, tol
             raise SmootherNotConverged(f"relinearisation did not settle in {max_outer} iterations "
                                        f"(last step {stats['last_step']:.2e})", stats)
     # final residuals and covariance at the last linearisation point (x at zero perturbation == solution)
-    rg, ra, rm = (np.asarray(v).T for v in res_fun(x, p))
-    wa = _irls_weight(np.sum(ra**2, axis=1), cfg.acc_robust, cfg.robust_loss)
-    wm = _irls_weight(np.sum(rm**2, axis=1), cfg.mag_robust, cfg.robust_loss)
+    rg, ra, rm = (np.asarray(v).T for v in res_fun(x, params(np.ones(K), np.ones(K), lam)))
+    wa = inl_a * (lam * _irls_weight(np.sum(ra**2, axis=1), cfg.acc_robust, loss) + 1 - lam) * (n_a > 0)
+    wm = inl_m * (lam * _irls_weight(np.sum(rm**2, axis=1), cfg.mag_robust, loss) + 1 - lam) * (w_m > 0)
     Hu = _to_scipy(gn_fun(x, p))
     H = (Hu + sp.triu(Hu, 1).T).tocsc()
-    nuis = np.r_[0: 3 * K, (3 * K + 12 + np.arange(3)) if not field_fixed else np.array([], int)].astype(int)
-    cal_idx = np.arange(3 * K, 3 * K + 12)
+    nuis = np.r_[0: 3 * K - 3, (3 * K + 12 + np.arange(3)) if not field_fixed else np.array([], int)].astype(int)
+    cal_idx = np.r_[3 * K - 3: 3 * K + 12]  # attitude at the last knot, then theta
     Haa = H[nuis][:, nuis].tocsc()
     Hab = H[nuis][:, cal_idx].toarray()
     Hbb = H[cal_idx][:, cal_idx].toarray()
     lu = spla.splu(Haa)
     S = Hbb - Hab.T @ lu.solve(Hab)
-    cov_post = np.linalg.inv(0.5 * (S + S.T))
+    S = 0.5 * (S + S.T)
+    cov_post = np.linalg.inv(S)[3:, 3:]
     D, b = theta[:9].reshape(3, 3), theta[9:]
     dq, jac, sub = preintegrate(t, log.gyro, D, b, knots, step)
     quat = _spread(qbar, dq, sub, knots, t, step)
     resid = {"gyro": rg, "acc": ra, "acc_weight": wa, "mag": rm if has_mag else None,
              "mag_weight": wm if has_mag else None}
-    return theta, 0.5 * (cov_post + cov_post.T), qbar, quat, (m if has_mag else None), resid, stats
+    return theta, 0.5 * (cov_post + cov_post.T), qbar, quat, (m if has_mag else None), resid, stats, S
 
 
 def _to_scipy(dm):
@@ -573,8 +619,19 @@ def _to_scipy(dm):
     return sp.csc_matrix((np.asarray(dm.nonzeros()), (rows, cols)), shape=dm.shape)
 
 
+def ekf_initial(log, prior, cfg, mag_field_ned=None):
+    """Run :class:`estimator.ekf.GyroCalEKF` over ``log`` from ``prior``; return its attitude (N, 4) and its
+    final calibration (the smoother's initial trajectory and first linearisation point)."""
+    from .ekf import GyroCalEKF
+
+    kw = {} if mag_field_ned is None else {"mag_ref": np.asarray(mag_field_ned, float)}
+    ekf = GyroCalEKF(prior, cfg, rate=log.rate, **kw)
+    res = ekf.run(log)
+    return np.asarray(res["quat"]), ekf.calibration
+
+
 def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig | None = None, *,
-           attitude_init=None, mag_field_ned=None, knot_interval=0.1, max_window=600.0, max_iter=100,
+           attitude_init="ekf", mag_field_ned=None, knot_interval=0.1, max_window=600.0, max_iter=100,
            tol=1e-8, max_outer=6, init_tau=1.0):
     """Batch MAP estimate of the attitude trajectory and of a constant gyro calibration (D, b) over ``log``.
 
@@ -589,9 +646,12 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
     config : NoiseConfig, optional
         Noise densities shared with the EKF (gyro_noise rad/s/sqrt(Hz), acc_noise m/s^2 per sample, mag_noise
         per sample, acc_huber / mag_huber in standard deviations, gravity m/s^2).
-    attitude_init : (N, 4) array, optional
-        Initial attitude at every sample (body->NED, scalar first), e.g. the EKF's; default a complementary
-        filter on the preintegrated gyro, accelerometer tilt and magnetometer heading.
+    attitude_init : "ekf", "complementary" or (N, 4) array
+        Initial attitude trajectory.  "ekf" (default): run :class:`estimator.ekf.GyroCalEKF` from ``init``
+        with ``config`` and start from its attitude, and linearise first about its final calibration (the
+        prior stays ``init``); "complementary" (or None): a complementary filter on the gyro preintegrated
+        through ``init``, the accelerometer tilt and the magnetometer heading; an array: the attitude at every
+        sample (body->NED, scalar first).
     mag_field_ned : (3,) array, optional
         The Earth field in NED, in the magnetometer's unit; when given the heading is absolute, otherwise the
         field is estimated and the heading is that of the initial trajectory at the first sample.
@@ -627,19 +687,33 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
     residuals: dict[str, list] = {}
     m_field = None
     theta, cov = prior.vector, prior.covariance
+    if cov is None:
+        cov = np.diag([BROAD_PRIOR_STD[0] ** 2] * 9 + [BROAD_PRIOR_STD[1] ** 2] * 3)
+    info = np.zeros((15, 15))
+    info[3:, 3:] = np.linalg.inv(cov)
+    q_last = None
     for w in range(n_win):
         lo, hi = bounds[w], bounds[w + 1] + 1
         sub_log = log.slice(lo, hi)
         knots, step = knot_indices(sub_log.t, knot_interval)
-        if attitude_init is not None:
+        lin_theta = None
+        if isinstance(attitude_init, str) and attitude_init == "ekf":
+            q_ekf, cal_ekf = ekf_initial(sub_log, GyroCalibration(theta[:9].reshape(3, 3), theta[9:], cov,
+                                                                  unit=prior.unit), cfg, mag_field_ned)
+            q_init = q_ekf[knots]
+            lin_theta = cal_ekf.vector
+        elif attitude_init is not None and not isinstance(attitude_init, str):
             q_init = np.asarray(attitude_init, float)[lo:hi][knots]
+        elif attitude_init not in (None, "complementary"):
+            raise ValueError(f"attitude_init must be 'ekf', 'complementary' or an (N, 4) array, not {attitude_init!r}")
         else:
             D0, b0 = theta[:9].reshape(3, 3), theta[9:]
             dq0, _, _ = preintegrate(sub_log.t, sub_log.gyro, D0, b0, knots, step)
             q_init = _initial_attitude(sub_log, dq0, knots, step, init_tau, mag_field_ned)
-        wprior = GyroCalibration(theta[:9].reshape(3, 3), theta[9:], cov, unit=prior.unit)
-        theta, cov, qk, qw, m_field, res, st = _solve_window(
-            sub_log, wprior, cfg, q_init, knots, step, mag_field_ned, max_iter, tol, max_outer)
+        theta, cov, qk, qw, m_field, res, st, info = _solve_window(
+            sub_log, theta, info, q_last, cfg, q_init, knots, step, mag_field_ned, max_iter, tol, max_outer,
+            lin_theta)
+        q_last = qk[-1]
         st["samples"] = (int(lo), int(hi))
         windows.append(st)
         quat[lo:hi] = qw

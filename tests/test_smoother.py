@@ -1,0 +1,170 @@
+"""The batch smoother (estimator.smoother) against simulation truth and against the EKF on the same flights.
+
+Flights: :func:`sim.flight.simulate_flight` (manoeuvres, linear-acceleration bursts, magnetometer), 100 Hz,
+1 % matrix errors; fixed seeds, so every number here is reproducible.  Sizes are small (60 s) so that the
+file runs in well under a minute; ``bench/smoother_scale.py`` runs the 1-10 minute logs.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from estimator.config import NoiseConfig
+from estimator.smoother import (
+    SmootherNotConverged,
+    ekf_initial,
+    knot_indices,
+    preintegrate,
+    smooth,
+)
+from initcal import quaternion as qt
+from initcal.errors import InputError
+from initcal.model import GyroCalibration
+from sim.flight import random_calibration, simulate_flight
+from sim.sensors import FIELD_NED
+
+PRIOR = GyroCalibration.identity(matrix_std=0.02, bias_std=0.02)
+
+
+def _rmse_deg(q, truth):
+    return float(np.degrees(np.sqrt(np.mean(qt.angle_between(q, truth) ** 2))))
+
+
+def _flight(seed, duration=60.0, **kw):
+    rng = np.random.default_rng(seed)
+    truth = random_calibration(rng)
+    log = simulate_flight(duration=duration, truth=truth, rng=rng, bias_rw=0.0, **kw)
+    return log, truth
+
+
+@pytest.fixture(scope="module")
+def flight():
+    """A 60 s manoeuvring flight with 2 m/s^2 acceleration bursts, its smoother and EKF solutions."""
+    log, truth = _flight(11)
+    res = smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED)
+    q_ekf, cal_ekf = ekf_initial(log, PRIOR, NoiseConfig(), FIELD_NED)
+    return log, truth, res, q_ekf, cal_ekf
+
+
+def test_preintegration_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(0)
+    t = np.arange(101) * 0.01
+    gyro = rng.standard_normal((101, 3))
+    knots, step = knot_indices(t, 0.1)
+    D = np.eye(3) + 0.01 * rng.standard_normal((3, 3))
+    b = 0.01 * rng.standard_normal(3)
+    dq, jac, sub = preintegrate(t, gyro, D, b, knots, step)
+    # the knot-to-knot rotations are the zero-order-hold integral of omega = inv(D) (raw - b)
+    omega = np.linalg.solve(D, (gyro - b).T).T
+    q = qt.integrate(np.array([1.0, 0, 0, 0]), omega[1:], np.diff(t))
+    assert np.degrees(qt.angle_between(q[knots[3]], qt.multiply(q[knots[2]], dq[2]))) < 1e-10
+    theta = np.concatenate([D.ravel(), b])
+    eps = 1e-6
+    for i in range(12):
+        th = theta.copy()
+        th[i] += eps
+        dq2, _, _ = preintegrate(t, gyro, th[:9].reshape(3, 3), th[9:], knots, step)
+        num = qt.to_rotvec(qt.multiply(qt.conjugate(dq), dq2)) / eps
+        np.testing.assert_allclose(num, jac[:, :, i], atol=1e-6 * max(1.0, np.abs(jac[:, :, i]).max()))
+
+
+def test_errors_lie_within_own_covariance(flight):
+    log, truth, res, _, _ = flight
+    err = res.calibration.vector - truth.vector
+    z = err / res.calibration.std
+    assert np.all(np.abs(z) < 3.0), z
+    nees = err @ np.linalg.solve(res.covariance, err)
+    assert nees < chi2.ppf(0.999, 12), nees
+    # and the smoother has actually learned: D error well below the 1 % it started from
+    assert res.calibration.errors(truth)["e_D"] < 0.2 * PRIOR.errors(truth)["e_D"]
+    assert res.stats["status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert res.calibration.method == "smoother"
+
+
+def test_attitude_rmse_bound_and_shapes(flight):
+    log, truth, res, _, _ = flight
+    assert res.quat.shape == (len(log), 4)
+    np.testing.assert_allclose(np.linalg.norm(res.quat, axis=1), 1.0, atol=1e-12)
+    assert _rmse_deg(res.quat, log.truth["quat"]) < 0.1
+    # the knots are the decision variables; between them the attitude follows the gyro
+    assert res.knot_quat.shape == (len(res.knot_t), 4)
+    # the robust loss has switched off the knots inside the acceleration bursts, not the others
+    assert res.residuals["acc_weight"].min() < 0.01
+    assert np.median(res.residuals["acc_weight"]) > 0.5
+
+
+def test_smoother_against_the_ekf_on_the_same_flights():
+    """Per flight: attitude RMSE smaller, EKF's final (D, b) within 3 sigma of the smoother's.  Over the flights:
+    the smoother's D and b errors are not larger than the EKF's (paired mean difference below two standard
+    errors).  For constant parameters the filter's final estimate and the smoother's are nearly the same
+    estimator (equal in the linear-Gaussian limit), so a per-flight "smaller" would be a coin toss."""
+    diff_D, diff_b = [], []
+    for seed in range(20, 25):
+        log, truth = _flight(seed, duration=40.0)
+        res = smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED)
+        q_ekf, cal_ekf = ekf_initial(log, PRIOR, NoiseConfig(), FIELD_NED)
+        rs, rk = _rmse_deg(res.quat, log.truth["quat"]), _rmse_deg(q_ekf, log.truth["quat"])
+        assert rs < 0.8 * rk, (seed, rs, rk)
+        z = (cal_ekf.vector - res.calibration.vector) / res.calibration.std
+        assert np.all(np.abs(z) < 3.0), (seed, z)
+        e_s, e_k = res.calibration.errors(truth), cal_ekf.errors(truth)
+        diff_D.append(e_s["e_D"] - e_k["e_D"])
+        diff_b.append(e_s["e_b"] - e_k["e_b"])
+    for d in (np.array(diff_D), np.array(diff_b)):
+        assert d.mean() <= 2 * d.std(ddof=1) / np.sqrt(len(d)), d
+
+
+def test_complementary_initialisation_reaches_the_same_optimum(flight):
+    log, truth, res, _, _ = flight
+    res_c = smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, attitude_init="complementary")
+    np.testing.assert_allclose(res_c.calibration.vector, res.calibration.vector, atol=1e-6)
+    assert res_c.stats["iterations"] >= res.stats["iterations"]
+
+
+def test_non_converged_solve_raises_with_stats_and_no_answer(flight):
+    log = flight[0]
+    with pytest.raises(SmootherNotConverged, match=r"IPOPT stopped with status 'Maximum_Iterations_Exceeded'") as ei:
+        smooth(log.slice(0, 1500), PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, max_iter=1,
+               attitude_init="complementary")
+    assert ei.value.stats["status"] == "Maximum_Iterations_Exceeded"
+    assert not hasattr(ei.value, "calibration")
+
+
+def test_windows_chain_the_posterior():
+    log, truth = _flight(5, duration=40.0)
+    one = smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED)
+    two = smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, max_window=20.0)
+    assert len(two.stats["windows"]) == 2 and len(one.stats["windows"]) == 1
+    # the chained answer agrees with the one-shot answer inside its uncertainty (not exactly: the first
+    # window's attitude is solved without the second window's data), and is as certain
+    z = (two.calibration.vector - one.calibration.vector) / one.calibration.std
+    assert np.all(np.abs(z) < 1.0), z
+    zt = (two.calibration.vector - truth.vector) / two.calibration.std
+    assert np.all(np.abs(zt) < 3.0), zt
+    np.testing.assert_allclose(two.calibration.std, one.calibration.std, rtol=0.15)
+    assert _rmse_deg(two.quat, log.truth["quat"]) < 0.15
+
+
+def test_without_magnetometer_and_with_estimated_field():
+    log, truth = _flight(7, duration=40.0)
+    res = smooth(log, PRIOR, NoiseConfig())  # field estimated, heading gauge from the EKF start
+    z = (res.calibration.vector - truth.vector) / res.calibration.std
+    assert np.all(np.abs(z) < 3.0), z
+    # the estimated field has the true dip and magnitude (its heading is the gauge)
+    m = res.mag_field_ned
+    assert abs(np.hypot(m[0], m[1]) - np.hypot(*FIELD_NED[:2])) < 0.5
+    assert abs(m[2] - FIELD_NED[2]) < 0.5
+    log.mag = None
+    res_nomag = smooth(log, PRIOR, NoiseConfig())
+    assert res_nomag.mag_field_ned is None and res_nomag.residuals["mag"] is None
+    z = (res_nomag.calibration.vector - truth.vector) / res_nomag.calibration.std
+    assert np.all(np.abs(z) < 3.0), z
+    # without a heading reference the heading-related parameters are less certain
+    assert np.all(res_nomag.calibration.std >= 0.99 * res.calibration.std)
+
+
+def test_too_short_log_is_an_input_error():
+    log, _ = _flight(3, duration=0.1)
+    with pytest.raises(InputError, match="knots; the smoother needs at least 3"):
+        smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, knot_interval=0.1)
