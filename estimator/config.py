@@ -18,6 +18,9 @@ class NoiseConfig:
     bias_rw: random-walk density of b, output unit/sqrt(s);
     acc_noise: accelerometer white noise std per sample, m/s^2 (used for the gravity-direction update);
     acc_gate: accept an accelerometer update only when | |a| - g | < acc_gate, m/s^2;
+    acc_motion: std of the unmodelled (non-gravitational) acceleration left in an accelerometer update,
+        m/s^2, added to its noise without averaging down (0 for a vehicle that moves at constant velocity
+        between gated bursts; ~0.1 for hand-held motion);
     mag_noise: magnetometer white noise std per sample, in the magnetometer's unit;
     mag_gate_rel: accept a magnetometer update only when | |m| - |m_ref| | < mag_gate_rel * |m_ref|;
     chi2_gate: innovation chi-square gate probability (e.g. 0.999) applied to both updates;
@@ -36,6 +39,7 @@ class NoiseConfig:
     bias_rw: float = 1e-5
     acc_noise: float = 0.05
     acc_gate: float = 0.5
+    acc_motion: float = 0.0
     mag_noise: float = 0.5
     mag_gate_rel: float = 0.15
     chi2_gate: float = 0.999

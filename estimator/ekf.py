@@ -182,7 +182,7 @@ def acc_measurement(f_sum, n, noise: NoiseConfig):
     """
     z = f_sum / n
     v = np.array([0.0, 0.0, -noise.gravity])
-    R = (noise.acc_noise**2 / n + getattr(noise, "acc_motion", 0.0) ** 2) * np.eye(3)
+    R = (noise.acc_noise**2 / n + noise.acc_motion**2) * np.eye(3)
     return z, z - v, skew3(v), R
 
 
