@@ -30,6 +30,8 @@ from .imulog import ImuLog
 from .segmentation import SegmentationConfig, detect_rest, rest_mean
 from .units import G
 
+#: Largest acceptable 1-sigma before the fit is refused: misalignment (rad), scale (relative), bias (m/s^2).
+MAX_STD = {"misalignment": 0.01, "scale": 0.005, "bias": 0.05}
 #: Parameter order of :class:`AccelCalibration` vectors and covariance.
 ACCEL_PARAMETER_NAMES = ("mis_yz", "mis_zy", "mis_zx", "s_x", "s_y", "s_z", "b_x", "b_y", "b_z")
 
@@ -161,48 +163,81 @@ def _ellipsoid_start(means, g):
     return np.concatenate([np.zeros(3), K / sd, mu + sd * B])
 
 
-def fit(means, g=G, weights=None):
+def fit(means, g=G, misalignment=True):
     """Fit ``(T, K, B)`` to the mean raw readings of rest poses ``means`` (P, 3); returns (params, cov, res).
 
-    ``cov``: Gauss-Newton covariance ``s^2 inv(J^T J)`` with ``s`` the residual RMS (m/s^2).
+    ``misalignment=False`` fixes ``T = I`` and fits scale and bias only (6 parameters; their rows and columns of
+    ``cov`` are zero).  ``cov``: Gauss-Newton covariance ``s^2 inv(J^T J)`` with ``s`` the residual RMS (m/s^2).
+    Raises :class:`UnobservableError` when the Jacobian is rank-deficient or a 1-sigma exceeds :data:`MAX_STD`.
     """
     from scipy.optimize import least_squares
 
     means = np.asarray(means, dtype=float)
-    if len(means) < 9:
+    free = np.arange(9) if misalignment else np.arange(3, 9)
+    names = [ACCEL_PARAMETER_NAMES[i] for i in free]
+    if len(means) < len(free):
         raise UnobservableError(
-            f"accelerometer: {len(means)} rest pose(s) found; the multi-position calibration needs at least 9 "
-            "(imu_tk asks for 12), in orientations spread over the sphere",
-            parameters=list(ACCEL_PARAMETER_NAMES),
+            f"accelerometer: {len(means)} rest pose(s) found; the multi-position calibration needs at least "
+            f"{len(free)} (imu_tk asks for 12), in orientations spread over the sphere",
+            parameters=names,
         )
     p0 = _ellipsoid_start(means, g)
     K0 = np.abs(p0[3:6])
     scale = np.concatenate([np.full(3, 1e-2), K0, np.maximum(np.abs(p0[6:9]), 0.1 * g / K0)])
-    sol = least_squares(_residuals, p0, args=(means, g), x_scale=scale, method="lm", xtol=1e-14, ftol=1e-14,
-                        gtol=1e-14, max_nfev=2000)
+
+    def full(x):
+        p = p0.copy()
+        p[free] = x
+        return p
+
+    sol = least_squares(lambda x: _residuals(full(x), means, g), p0[free], x_scale=scale[free], method="lm",
+                        xtol=1e-14, ftol=1e-14, gtol=1e-14, max_nfev=2000)
     J, r = sol.jac, sol.fun
-    dof = max(len(r) - 9, 1)
+    dof = max(len(r) - len(free), 1)
     s2 = float(r @ r) / dof
     cn = np.linalg.norm(J, axis=0)
     cn[cn == 0] = 1.0
-    sv = np.linalg.svd(J / cn, compute_uv=False)
-    if sv[-1] <= 1e-8 * sv[0]:
-        raise UnobservableError(
-            "accelerometer: the rest poses do not determine all 9 parameters (rank-deficient fit); hold the "
-            "sensor still in orientations spread over the sphere, each axis pointing up and down",
-            parameters=list(ACCEL_PARAMETER_NAMES),
-        )
     Jn = J / cn
-    cov = s2 * np.linalg.inv(Jn.T @ Jn) / np.outer(cn, cn)
-    return sol.x, 0.5 * (cov + cov.T), r
+    _, sv, Vt = np.linalg.svd(Jn)
+    if sv[-1] <= 1e-8 * sv[0]:
+        weight = np.sum(Vt[int(np.sum(sv > 1e-8 * sv[0])) :] ** 2, axis=0)
+        bad = [names[i] for i in np.argsort(-weight) if weight[i] > 0.05]
+        raise UnobservableError(
+            f"accelerometer: the rest poses do not determine {', '.join(bad)} (rank-deficient fit); poses only "
+            "along the sensor axes leave the misalignment undetermined: hold the sensor still in orientations "
+            "spread over the sphere, some of them tilted (two or three axes off the vertical)",
+            parameters=bad,
+        )
+    params = full(sol.x)
+    cov = np.zeros((9, 9))
+    cov[np.ix_(free, free)] = s2 * np.linalg.inv(Jn.T @ Jn) / np.outer(cn, cn)
+    cov = 0.5 * (cov + cov.T)
+    sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+    K = np.abs(params[3:6])
+    rel = np.concatenate([sd[:3] / MAX_STD["misalignment"], sd[3:6] / K / MAX_STD["scale"],
+                          sd[6:9] * K / MAX_STD["bias"]])
+    bad = np.flatnonzero(rel > 1)
+    if len(bad):
+        raise UnobservableError(
+            f"accelerometer: the rest poses do not determine {', '.join(ACCEL_PARAMETER_NAMES[i] for i in bad)} "
+            f"(1-sigma {', '.join(f'{ACCEL_PARAMETER_NAMES[i]} = {sd[i]:.3g}' for i in bad)}); poses only "
+            "along the sensor axes leave the misalignment undetermined: add tilted poses (two or three axes off "
+            "the vertical)",
+            parameters=[ACCEL_PARAMETER_NAMES[i] for i in bad],
+        )
+    return params, cov, r
 
 
-def calibrate(log: ImuLog, g=G, segmentation: SegmentationConfig | None = None, rests=None) -> AccelCalibration:
+def calibrate(log: ImuLog, g=G, segmentation: SegmentationConfig | None = None, rests=None,
+              misalignment="auto") -> AccelCalibration:
     """Calibrate the accelerometer of ``log`` from its rest windows (see the module docstring).
 
     ``g``: local gravity, m/s^2 (imu_tk's example uses 9.81744); ``rests``: inclusive (start, stop) windows, found
     by :func:`initcal.segmentation.detect_rest` when omitted.  Each window's mean reading is one equation (as in
-    imu_tk); a pose held twice simply counts twice.
+    imu_tk); a pose held twice simply counts twice.  ``misalignment``: True fits all 9 parameters, False fixes
+    ``T = I`` (scale and bias only), "auto" (default) tries 9 and falls back to 6 when the poses do not determine
+    the misalignment (e.g. only the body axes held vertical, as in the paper's gyro protocol); the result's
+    ``diagnostics["model"]`` says which, and ``diagnostics["notes"]`` why.
 
     Raises :class:`UnobservableError` when the poses are too few or too alike, :class:`InputError` when the
     log has no rest at all.
@@ -213,10 +248,24 @@ def calibrate(log: ImuLog, g=G, segmentation: SegmentationConfig | None = None, 
         raise InputError("accelerometer: no rest window found; the multi-position calibration needs the sensor "
                          f"held still (at least {cfg.min_rest:.1f} s) in several orientations")
     means = np.array([rest_mean(log.acc, w, cfg.margin)[0] for w in rests])
-    params, cov, r = fit(means, g)
+    notes = []
+    if misalignment == "auto":
+        try:
+            params, cov, r = fit(means, g, True)
+            with_mis = True
+        except UnobservableError as exc:
+            if not any(p.startswith("mis_") for p in exc.parameters):
+                raise
+            params, cov, r = fit(means, g, False)
+            with_mis = False
+            notes.append(f"misalignment not fitted (T = I): {exc}")
+    else:
+        with_mis = bool(misalignment)
+        params, cov, r = fit(means, g, with_mis)
     cal = AccelCalibration(_T(params[:3]), params[3:6], params[6:9], g, cov, log.units.get("acc", "counts"))
     norms = np.linalg.norm(cal.correct(means), axis=1)
     cal.diagnostics = {
+        "model": "scale, misalignment, bias (9)" if with_mis else "scale, bias (6; T = I)", "notes": notes,
         "rest_windows": len(rests),
         "residual_rms": float(np.sqrt(np.mean(r * r))),
         "norm_error_rel": float(np.median(np.abs(norms - g)) / g),
