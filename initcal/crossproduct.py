@@ -139,7 +139,32 @@ def rotation_reasons(seg: Segmentation, references):
             f"only {useful} rotation(s) move the reference vector; at least 4, about different axes, are "
             "needed (the paper uses 24 rotations of 90 deg)"
         )
+    else:
+        reasons.extend(_axis_reasons(seg, references, useful))
     return reasons
+
+
+def _axis_reasons(seg: Segmentation, references, useful):
+    """Sentences for a session with enough rotations that still turn about too few axes, or too few for the
+    requested precision.  Only shown when the calibration is refused."""
+    bad = set.intersection(*(set(seg.useless(r)) for r in references))
+    axes = [r.axis for i, r in enumerate(seg.rotations) if i not in bad and r.axis is not None]
+    if not axes:
+        return []
+    ev = np.linalg.eigvalsh(sum(np.outer(a, a) for a in axes))
+    span = int(np.sum(ev > 0.05 * ev[-1]))
+    if span < 3:
+        return [
+            f"the {useful} rotations that move the reference vector turn about only {span} independent body "
+            "axis direction(s): the matrix needs rotations about all three body axes (the paper turns about "
+            "x, y and z from six attitudes)"
+        ]
+    if useful < 12:
+        return [
+            f"only {useful} rotations move the reference vector: too few to determine the 12 parameters to the "
+            "required precision (the paper uses 24 rotations of 90 deg from six attitudes)"
+        ]
+    return []
 
 
 def _ranges(idx):

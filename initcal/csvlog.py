@@ -24,8 +24,10 @@ ACC_UNITS = {"m/s^2": 1.0, "m/s2": 1.0, "g": G}
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 
 
-def read_csv(path, columns=None, gyro_unit="rad/s", acc_unit="m/s^2", time_unit="s", delimiter=None):
+def read_csv(path, columns=None, gyro_unit="rad/s", acc_unit="m/s^2", time_unit="s", delimiter=None, max_gap=None):
     """Read a CSV log into an :class:`ImuLog` (gyro in rad/s unless ``gyro_unit="counts"``).
+
+    ``max_gap`` (s): the longest accepted step between time stamps (default: see :meth:`ImuLog.validate`).
 
     Raises :class:`InputError` naming the file, row (1-based, header = row 1) and column of the first problem:
     empty file, missing header or columns, a non-numeric cell, NaN/inf, bad time stamps (see
@@ -90,7 +92,7 @@ def read_csv(path, columns=None, gyro_unit="rad/s", acc_unit="m/s^2", time_unit=
                  meta={"source": name, "format": "csv"})
     # validation reports data rows; shift by one for the header row
     try:
-        log.meta["validation"] = log.validate(source=name)
+        log.meta["validation"] = log.validate(max_gap=max_gap, source=name)
     except InputError as exc:
         raise InputError(_shift_rows(str(exc))) from None
     return log

@@ -29,7 +29,11 @@ class SegmentationConfig:
     min_rotation_deg: spans that turn less than this (provisional calibration) are treated as rest jitter
     and merged; useless_deg: a rotation that moves a reference vector's direction by less than this is
     useless for that reference; full_turn_deg: a rotation whose angle exceeds this counts as a full turn;
-    margin: samples trimmed from each end of a rest window before averaging over it.
+    margin: samples trimmed from each end of a rest window before averaging over it;
+    max_rest_rate_frac: a candidate rest window whose mean raw rate differs from the median of all candidates'
+    mean rates by more than this fraction of the log's typical turning rate (95th percentile) is motion at a
+    steady rate, not rest (unitless); max_rest_tilt_deg: a candidate whose accelerometer direction turns by more
+    than this between its first and last quarter is motion, not rest (degrees).
     """
 
     window: float = 0.3
@@ -39,6 +43,8 @@ class SegmentationConfig:
     useless_deg: float = 3.0
     full_turn_deg: float = 320.0
     margin: int = 2
+    max_rest_rate_frac: float = 0.1
+    max_rest_tilt_deg: float = 10.0
 
 
 @dataclass
@@ -149,7 +155,33 @@ def detect_rest(log: ImuLog, cfg: SegmentationConfig | None = None):
     ref_a = max(np.percentile(sa, 10), 1e-9 * max(np.abs(log.acc).max(), 1e-12))
     still = (sg <= cfg.threshold_factor * ref_g + 1e-12) & (sa <= cfg.threshold_factor * ref_a + 1e-12)
     min_len = max(int(round(cfg.min_rest * log.rate)), 3)
-    return [(a, b) for a, b in _runs(still) if b - a + 1 >= min_len]
+    return _genuine_rests(log, [(a, b) for a, b in _runs(still) if b - a + 1 >= min_len], cfg)
+
+
+def _genuine_rests(log: ImuLog, rests, cfg: SegmentationConfig):
+    """Drop candidate windows that are steady motion rather than rest (the thresholds above are relative to
+    the quietest windows, so a log without any rest still has 'quietest' windows).
+
+    A rest window reads the gyro bias, which all rest windows share, and sees a fixed gravity direction.
+    """
+    if not rests:
+        return rests
+    means = np.array([log.gyro[a : b + 1].mean(axis=0) for a, b in rests])
+    bias = np.median(means, axis=0)
+    typical = float(np.percentile(np.linalg.norm(log.gyro - bias, axis=1), 95))
+    keep = []
+    for (a, b), m in zip(rests, means):
+        if typical > 0 and np.linalg.norm(m - bias) > cfg.max_rest_rate_frac * typical:
+            continue
+        k = max((b - a + 1) // 4, 1)
+        u, v = log.acc[a : a + k].mean(axis=0), log.acc[b - k + 1 : b + 1].mean(axis=0)
+        nu, nv = np.linalg.norm(u), np.linalg.norm(v)
+        if nu > 0 and nv > 0:
+            tilt = np.rad2deg(np.arccos(np.clip(u @ v / (nu * nv), -1.0, 1.0)))
+            if tilt > cfg.max_rest_tilt_deg:
+                continue
+        keep.append((a, b))
+    return keep
 
 
 def rest_mean(x, window, margin=0):
@@ -211,8 +243,8 @@ def segment(log: ImuLog, cfg: SegmentationConfig | None = None, nominal_scale=1.
     rests = detect_rest(log, cfg)
     if not rests:
         raise InputError(
-            "no rest window found: the calibration needs the sensor held still (at least "
-            f"{cfg.min_rest:.1f} s) before and after each rotation"
+            f"{log.meta.get('source', 'log')}: no rest window found: the calibration needs the sensor held "
+            f"still (at least {cfg.min_rest:.1f} s) before and after each rotation"
         )
     rotations = [
         RotationSpan(a_stop, b_start, (a_start, a_stop), (b_start, b_stop))

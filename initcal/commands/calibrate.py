@@ -28,9 +28,12 @@ def run(args):
     from .. import crossproduct, fong
     from ..atomic import write_text
     from ..diagnostics import ObservabilityLimits
+    from ..checks import check_calibration_log, check_output_path
     from ..segmentation import segment
 
+    check_output_path(args.out, args.log)
     log = read_log(args)
+    check_calibration_log(log, args.gyro_unit)
     nominal = args.nominal_scale or 1.0
     refs = ("gravity", "magnetic") if args.method == "vector-aided" else ("gravity",)
     if args.method == "vector-aided" and log.mag is None:

@@ -27,7 +27,7 @@ def read_npz(path, rate=None, max_gap=None):
     name = os.fspath(path)
     try:
         data = np.load(name, allow_pickle=False)
-    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise InputError(f"{name}: not a readable .npz archive ({exc})") from None
     with data:
         g, a = _first(data, ("gyr", "gyro")), _first(data, ("acc", "accel"))
