@@ -15,6 +15,8 @@ def add_log_options(p):
     p.add_argument("--acc-unit", default="m/s^2", choices=["m/s^2", "g"],
                    help="unit of the accelerometer columns (default m/s^2)")
     p.add_argument("--time-unit", default="s", choices=["s", "ms", "us", "ns"], help="unit of t (default s)")
+    p.add_argument("--max-gap", type=float, default=None, metavar="SECONDS",
+                   help="longest accepted step between time stamps, s (default: 20 median steps, at least 0.5 s)")
 
 
 def parse_columns(text):
