@@ -32,7 +32,7 @@ Model (frames: world = NED, body = sensor; quaternions body->NED, scalar first; 
   magnetometer, the heading of the whole trajectory is a gauge freedom, fixed by holding the first knot's
   rotation about the vertical at the initial trajectory's heading.
 * **Prior** on ``theta`` from a :class:`~initcal.model.GyroCalibration` and its covariance (a stated broad
-  prior, 0.1 per entry of D and 0.1 output unit for b, when it has none).
+  prior, 0.05 per entry of D and 0.05 output unit for b, the EKF's, when it has none).
 * **Noise** parameters: :class:`estimator.config.NoiseConfig`, the same the EKF uses.  ``D`` and ``b`` are
   constant over the log (``matrix_rw``/``bias_rw`` are not used inside one window).
 
@@ -72,7 +72,7 @@ from sim.trajectory import right_jacobian
 from .config import NoiseConfig
 
 #: Broad prior used when the initial calibration has no covariance: std of each entry of D, and of b.
-BROAD_PRIOR_STD = (0.1, 0.1)
+BROAD_PRIOR_STD = (0.05, 0.05)
 _ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 _UP = np.array([0.0, 0.0, -1.0])
 
@@ -630,9 +630,33 @@ def ekf_initial(log, prior, cfg, mag_field_ned=None):
     return np.asarray(res["quat"]), ekf.calibration
 
 
+def smooth_after_ekf(log, start, noise, ekf_quat, ekf_calibration, mag_field_ned=None, use_mag=True,
+                     knot_interval=0.1):
+    """The ``gyrocal refine --smoother`` step: :func:`smooth` from the EKF's attitude ``ekf_quat`` (N, 4) and
+    linearised first about its final calibration, with the EKF's starting calibration ``start`` as the prior.
+
+    A non-converged solve becomes :class:`~initcal.errors.UnobservableError` (exit status 3, nothing written).
+    """
+    import dataclasses
+
+    from initcal.errors import UnobservableError
+
+    if not use_mag and log.mag is not None:
+        log = dataclasses.replace(log, mag=None)
+    try:
+        res = smooth(log, start, noise, attitude_init=ekf_quat, linearize_about=ekf_calibration,
+                     mag_field_ned=mag_field_ned, knot_interval=knot_interval)
+    except SmootherNotConverged as exc:
+        raise UnobservableError(f"the batch smoother did not converge: {exc}", parameters=[],
+                                reasons=[str(exc)]) from None
+    res.calibration.diagnostics.update({"initialised_from": "ekf", "ekf_matrix": ekf_calibration.matrix.tolist(),
+                                        "ekf_bias": ekf_calibration.bias.tolist()})
+    return res
+
+
 def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig | None = None, *,
-           attitude_init="ekf", mag_field_ned=None, knot_interval=0.1, max_window=600.0, max_iter=100,
-           tol=1e-8, max_outer=6, init_tau=1.0):
+           attitude_init="ekf", linearize_about=None, mag_field_ned=None, knot_interval=0.1, max_window=600.0,
+           max_iter=100, tol=1e-8, max_outer=6, init_tau=1.0):
     """Batch MAP estimate of the attitude trajectory and of a constant gyro calibration (D, b) over ``log``.
 
     Parameters
@@ -652,6 +676,9 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
         prior stays ``init``); "complementary" (or None): a complementary filter on the gyro preintegrated
         through ``init``, the accelerometer tilt and the magnetometer heading; an array: the attitude at every
         sample (body->NED, scalar first).
+    linearize_about : GyroCalibration, optional
+        First linearisation point of (D, b) with an array ``attitude_init`` (e.g. the EKF's final
+        calibration; the prior stays ``init``); default the prior mean.
     mag_field_ned : (3,) array, optional
         The Earth field in NED, in the magnetometer's unit; when given the heading is absolute, otherwise the
         field is estimated and the heading is that of the initial trajectory at the first sample.
@@ -704,6 +731,8 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
             lin_theta = cal_ekf.vector
         elif attitude_init is not None and not isinstance(attitude_init, str):
             q_init = np.asarray(attitude_init, float)[lo:hi][knots]
+            if w == 0 and linearize_about is not None:
+                lin_theta = linearize_about.vector
         elif attitude_init not in (None, "complementary"):
             raise ValueError(f"attitude_init must be 'ekf', 'complementary' or an (N, 4) array, not {attitude_init!r}")
         else:

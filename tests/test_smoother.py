@@ -136,13 +136,13 @@ def test_windows_chain_the_posterior():
     one = smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED)
     two = smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, max_window=20.0)
     assert len(two.stats["windows"]) == 2 and len(one.stats["windows"]) == 1
-    # the chained answer agrees with the one-shot answer inside its uncertainty (not exactly: the first
-    # window's attitude is solved without the second window's data), and is as certain
+    # the second window's prior is the first one's marginal of (last attitude, D, b): the chained answer is
+    # the one-shot answer to a small fraction of its uncertainty, and as certain
     z = (two.calibration.vector - one.calibration.vector) / one.calibration.std
-    assert np.all(np.abs(z) < 1.0), z
+    assert np.all(np.abs(z) < 0.1), z
     zt = (two.calibration.vector - truth.vector) / two.calibration.std
     assert np.all(np.abs(zt) < 3.0), zt
-    np.testing.assert_allclose(two.calibration.std, one.calibration.std, rtol=0.15)
+    np.testing.assert_allclose(two.calibration.std, one.calibration.std, rtol=0.02)
     assert _rmse_deg(two.quat, log.truth["quat"]) < 0.15
 
 
@@ -168,3 +168,37 @@ def test_too_short_log_is_an_input_error():
     log, _ = _flight(3, duration=0.1)
     with pytest.raises(InputError, match="knots; the smoother needs at least 3"):
         smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, knot_interval=0.1)
+
+
+def test_refine_command_with_smoother(tmp_path, capsys, monkeypatch):
+    from initcal.cli import main
+    from initcal.csvlog import write_csv
+
+    log, truth = _flight(31, duration=40.0)
+    write_csv(log, tmp_path / "flight.csv")
+    (tmp_path / "init.json").write_text(PRIOR.to_json())
+    ref = ",".join(str(v) for v in FIELD_NED)
+    args = ["refine", str(tmp_path / "flight.csv"), "--init", str(tmp_path / "init.json"), "--mag-ref", ref,
+            "--mag-noise", "0.5", "--quiet"]
+    assert main(args + ["--out", str(tmp_path / "ekf.json")]) == 0
+    assert main(args + ["--out", str(tmp_path / "sm.json"), "--smoother",
+                        "--attitude-out", str(tmp_path / "att.csv")]) == 0
+    ekf = GyroCalibration.load(tmp_path / "ekf.json")
+    sm = GyroCalibration.load(tmp_path / "sm.json")
+    assert ekf.method == "ekf" and sm.method == "smoother"
+    z = (sm.vector - truth.vector) / sm.std
+    assert np.all(np.abs(z) < 3.0), z
+    att = np.loadtxt(tmp_path / "att.csv", delimiter=",", skiprows=1)
+    assert (tmp_path / "att.csv").read_text().splitlines()[0] == "t,qw,qx,qy,qz"
+    assert att.shape == (len(log), 5)
+    assert _rmse_deg(att[:, 1:], log.truth["quat"]) < 0.1
+    # a smoother that cannot converge is exit status 3 and writes nothing
+    import estimator.smoother as S
+
+    def failing(*a, **k):
+        raise S.SmootherNotConverged("IPOPT stopped with status 'Maximum_Iterations_Exceeded'", {})
+
+    monkeypatch.setattr(S, "smooth", failing)
+    assert main(args + ["--out", str(tmp_path / "fail.json"), "--smoother"]) == 3
+    assert not (tmp_path / "fail.json").exists()
+    assert "the batch smoother did not converge" in capsys.readouterr().err

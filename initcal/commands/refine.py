@@ -34,6 +34,10 @@ def add_arguments(p):
     p.add_argument("--acc-noise", type=float, default=None, help="accelerometer noise std per sample, m/s^2")
     p.add_argument("--mag-noise", type=float, default=None,
                    help="magnetometer noise std per sample (default 1 %% of the median field magnitude)")
+    p.add_argument("--smoother", action="store_true",
+                   help="after the EKF, solve the batch smoother (estimator.smoother) from the EKF's trajectory; "
+                        "CAL2.json and ATT.csv then hold the smoother's answer (magnetometer as a 3-D field)")
+    p.add_argument("--knot-interval", type=float, default=0.1, help="smoother knot spacing, s (default 0.1)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     add_log_options(p)
 
@@ -110,6 +114,13 @@ def run(args):
         "start": None if init is None else init.method,
     })
     cal.unit = init.unit if init is not None else unit
+    if args.smoother:
+        from estimator.smoother import smooth_after_ekf
+
+        sm = smooth_after_ekf(log, GyroCalEKF(init, noise).calibration, noise, res["quat"], cal, mag_field_ned=mag_ref,
+                              use_mag=mag is not None, knot_interval=args.knot_interval)
+        cal, res = sm.calibration, {**res, "quat": sm.quat}
+        cal.unit = init.unit if init is not None else unit
     write_text(args.out, cal.to_json(source={"log": os.path.abspath(args.log), "samples": len(log)}))
     if args.attitude_out:
         q = res["quat"]

@@ -1,0 +1,94 @@
+"""Solve time and peak memory of the batch smoother (estimator.smoother) for 1, 2, 5 and 10 minutes of 100 Hz.
+
+Each size runs in a fresh subprocess (so that peak memory is that run's own): a simulated manoeuvring flight
+(:func:`sim.flight.simulate_flight`, 1 % matrix errors, acceleration bursts, magnetometer), then
+``smooth(log, prior, NoiseConfig(), mag_field_ned=FIELD_NED)`` (EKF initialisation included in the time).
+Reported: wall and CPU time of ``smooth``, IPOPT iterations and relinearisations, knots, peak resident memory
+of the process (``resource.getrusage(RUSAGE_SELF).ru_maxrss``, includes Python + CasADi + the simulated log),
+the errors against truth and the growth exponent of time with duration (log-log slope).
+
+Longer logs: ``smooth`` cuts them into windows of ``max_window`` seconds (default 600 s) solved in order, each
+window's prior being the previous window's marginal of (attitude at its last knot, D, b); memory stays that of
+one window and time grows linearly.  ``--long 20`` adds a 20-minute run with the default 600 s windows.
+
+Usage: ``python bench/smoother_scale.py [--minutes 1 2 5 10] [--long 20] [--knot 0.1]``
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+CHILD = r"""
+import json, resource, sys, time
+import numpy as np
+from estimator.config import NoiseConfig
+from estimator.smoother import smooth
+from initcal import quaternion as qt
+from initcal.model import GyroCalibration
+from sim.flight import random_calibration, simulate_flight
+from sim.sensors import FIELD_NED
+minutes, knot = float(sys.argv[1]), float(sys.argv[2])
+rng = np.random.default_rng(2024)
+truth = random_calibration(rng)
+log = simulate_flight(duration=60.0 * minutes, truth=truth, rng=rng, bias_rw=0.0)
+prior = GyroCalibration.identity(matrix_std=0.02, bias_std=0.02)
+t0, c0 = time.perf_counter(), time.process_time()
+res = smooth(log, prior, NoiseConfig(), mag_field_ned=FIELD_NED, knot_interval=knot)
+wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+err = res.calibration.vector - truth.vector
+ang = qt.angle_between(res.quat, log.truth["quat"])
+print(json.dumps({
+    "minutes": minutes, "samples": len(log), "knots": res.stats["n_knots"], "windows": len(res.stats["windows"]),
+    "wall_s": wall, "cpu_s": cpu, "iterations": res.stats["iterations"], "outer": res.stats["outer"],
+    "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    "e_D": res.calibration.errors(truth)["e_D"], "e_b": res.calibration.errors(truth)["e_b"],
+    "max_abs_z": float(np.max(np.abs(err / res.calibration.std))),
+    "att_rmse_deg": float(np.degrees(np.sqrt(np.mean(ang ** 2)))),
+}))
+"""
+
+
+def run(minutes, knot):
+    out = subprocess.run([sys.executable, "-c", CHILD, str(minutes), str(knot)], capture_output=True, text=True,
+                         check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, nargs="+", default=[1, 2, 5, 10])
+    ap.add_argument("--long", type=float, default=None, help="also run this many minutes (windows of 600 s)")
+    ap.add_argument("--knot", type=float, default=0.1, help="knot interval, s")
+    args = ap.parse_args(argv)
+    sizes = list(args.minutes) + ([args.long] if args.long else [])
+    rows = []
+    print(f"| minutes | samples | knots | windows | wall s | CPU s | IPOPT it. | relin. | peak RSS MB | e_D | e_b "
+          f"| max abs z | att RMSE deg |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for m in sizes:
+        r = run(m, args.knot)
+        rows.append(r)
+        print(f"| {r['minutes']:g} | {r['samples']} | {r['knots']} | {r['windows']} | {r['wall_s']:.1f} | "
+              f"{r['cpu_s']:.1f} | {r['iterations']} | {r['outer']} | {r['maxrss_mb']:.0f} | {r['e_D']:.2e} | "
+              f"{r['e_b']:.2e} | {r['max_abs_z']:.2f} | {r['att_rmse_deg']:.3f} |", flush=True)
+    base = [r for r in rows if r["windows"] == 1]
+    if len(base) >= 2:
+        x = np.log([r["minutes"] for r in base])
+        for key in ("wall_s", "cpu_s", "maxrss_mb"):
+            slope = np.polyfit(x, np.log([r[key] for r in base]), 1)[0]
+            print(f"growth of {key} with duration (single window): exponent {slope:.2f}")
+    ten = [r for r in rows if r["minutes"] == 10]
+    if ten:
+        r = ten[0]
+        print(f"target 10 min < 60 s and < 4 GB: wall {r['wall_s']:.1f} s, peak {r['maxrss_mb']:.0f} MB -> "
+              f"{'met' if r['wall_s'] < 60 and r['maxrss_mb'] < 4096 else 'NOT met'}")
+    print("logs longer than 600 s: solved in windows of 600 s in order, each window's prior the previous one's "
+          "marginal of (last attitude, D, b); memory that of one window, time linear in duration")
+
+
+if __name__ == "__main__":
+    main()
