@@ -16,6 +16,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .crossproduct import CrossProductConfig, bias_rows, end_points, noise_levels, rotation_reasons
+from .crossproduct import calibrate as cp_calibrate
 from .diagnostics import finish
 from .errors import UnobservableError
 from .imulog import ImuLog
@@ -59,7 +60,7 @@ class _Batch:
 
 
 def calibrate(log: ImuLog, config: CrossProductConfig | None = None, segmentation: Segmentation | None = None,
-              mag_calibration=None, initial="rest", max_nfev=200):
+              mag_calibration=None, initial="rest", max_nfev=100):
     """Fong's nonlinear calibration of ``log``; same inputs, outputs and errors as
     :func:`initcal.crossproduct.calibrate` (``config.form`` is ignored: the method is its own form).
 
@@ -103,9 +104,14 @@ def calibrate(log: ImuLog, config: CrossProductConfig | None = None, segmentatio
             parts.append(w * (rows @ theta))
         return np.concatenate(parts)
 
+    reasons = rotation_reasons(seg, cfg.references)
+    # Whether the motion determines the 12 parameters is a property of the motion, not of the solver: the
+    # linear cross-product system is the kinematics' linearisation on the same data, and it answers in
+    # milliseconds, where Levenberg-Marquardt on a degenerate problem wanders for thousands of evaluations
+    # (its Jacobian away from the optimum can look well conditioned when the problem is not).
+    cp_calibrate(log, cfg.with_(form="integral"), seg, mag_calibration)
     x_scale = np.concatenate([np.full(9, 1.0 / cfg.nominal_scale), np.full(3, 0.01)])
     sol = least_squares(residuals, theta0, method="lm", x_scale=x_scale, max_nfev=max_nfev * 13)
-    reasons = rotation_reasons(seg, cfg.references)
     if not sol.success:
         raise UnobservableError(f"Fong's method did not converge: {sol.message}", reasons=reasons)
     extra = {
