@@ -1,0 +1,75 @@
+"""`gyrocal calibrate` and `gyrocal demo` end to end: files, schema and exit statuses."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+import sim
+from conftest import noisy_session
+from initcal import GyroCalibration, PARAMETER_NAMES
+from initcal.cli import main
+from initcal.csvlog import write_csv
+
+
+def test_calibrate_writes_the_pinned_schema(tmp_path, truth):
+    _, log = noisy_session(truth)
+    path = tmp_path / "session.csv"
+    write_csv(log, path)
+    out = tmp_path / "CAL.json"
+    for method in ("cross-product", "fong"):
+        assert main(["calibrate", str(path), "--out", str(out), "--method", method, "--quiet"]) == 0
+        data = json.loads(out.read_text())
+        gyro = data["gyro"]
+        assert np.array(gyro["matrix"]).shape == (3, 3)
+        assert np.array(gyro["bias"]).shape == (3,)
+        assert np.array(gyro["covariance"]).shape == (12, 12)
+        assert gyro["parameter_order"] == list(PARAMETER_NAMES)
+        cal = GyroCalibration.load(out)
+        assert cal.method == method
+        err = cal.errors(truth)
+        assert err["e_D"] < 0.003 and err["e_b"] < 0.012, (method, err)
+
+
+def test_vector_aided_needs_a_magnetometer(tmp_path, truth, capsys):
+    _, log = noisy_session(truth)
+    path = tmp_path / "session.csv"
+    write_csv(log, path)
+    out = tmp_path / "CAL.json"
+    assert main(["calibrate", str(path), "--out", str(out), "--method", "vector-aided"]) == 2
+    assert "needs magnetometer columns mx,my,mz" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_full_turn_session_exits_3_and_writes_nothing(tmp_path, truth):
+    traj = sim.paper_protocol(angle_deg=360, n_attitudes=1, n_rotations=36)
+    log = sim.simulate_imu(traj, sim.GyroModel(truth, noise_std=5e-3), sim.AccelModel(noise_std=0.05), rng=1)
+    path = tmp_path / "full_turns.csv"
+    write_csv(log, path)
+    out = tmp_path / "CAL.json"
+    proc = subprocess.run([sys.executable, "-m", "initcal.cli", "calibrate", str(path), "--out", str(out)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 3
+    assert "full turns" in proc.stderr and "Traceback" not in proc.stderr
+    assert not out.exists()
+
+
+def test_vector_aided_session_about_the_vertical_through_the_cli(tmp_path, truth):
+    traj = sim.about_vertical_session(rng=2, tilts=3)
+    log = sim.simulate_imu(traj, sim.GyroModel(truth, noise_std=5e-3), sim.AccelModel(noise_std=0.05),
+                           sim.MagModel(noise_std=0.2, hard_iron=np.array([5.0, -3.0, 2.0])), rng=1)
+    path = tmp_path / "vertical.csv"
+    write_csv(log, path)
+    out = tmp_path / "CAL.json"
+    assert main(["calibrate", str(path), "--out", str(out), "--method", "vector-aided", "--quiet"]) == 0
+    assert GyroCalibration.load(out).errors(truth)["e_D"] < 0.01
+
+
+def test_demo_prints_the_table_and_writes_figures(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path / "demo")]) == 0
+    text = capsys.readouterr().out
+    assert "cross-product (rest windows, weighted)" in text and "Fong (paper form)" in text
+    for name in ("segmentation.png", "gravity_prediction.png", "cal_cross_product.json", "session.csv"):
+        f = tmp_path / "demo" / name
+        assert f.exists() and f.stat().st_size > 1000
+    assert (tmp_path / "demo" / "segmentation.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
