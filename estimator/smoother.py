@@ -52,6 +52,7 @@ calibration.  Entry point: :func:`smooth`.
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -98,7 +99,8 @@ class SmootherResult:
     optimum, ``"gyro"`` (K-1, 3), ``"acc"`` (K, 3), ``"mag"`` (K, 3) or None, with the robust weights
     ``"acc_weight"``/``"mag_weight"`` (K,) (1: inlier, -> 0: down-weighted); stats: ``iterations`` (IPOPT,
     summed), ``outer`` (relinearisations), ``time`` (s, wall), ``status`` (IPOPT's last), ``windows`` (list of
-    per-window stats), ``n_knots``.
+    per-window stats), ``n_knots``; bias_path: ``"t"`` (S,) s and ``"b"`` (S, 3) output unit, the
+    piecewise-constant bias segments (one when ``NoiseConfig.bias_rw`` is 0).
     """
 
     calibration: GyroCalibration
@@ -109,6 +111,7 @@ class SmootherResult:
     mag_field_ned: np.ndarray | None
     residuals: dict[str, Any]
     stats: dict[str, Any] = field(default_factory=dict)
+    bias_path: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def matrix(self):
@@ -149,7 +152,8 @@ def knot_indices(t, knot_interval):
 
 
 def preintegrate(t, gyro, D, b, knots, step):
-    """Preintegrate the raw gyro between knots through ``omega = inv(D) (raw - b)``.
+    """Preintegrate the raw gyro between knots through ``omega = inv(D) (raw - b)``; ``b`` (3,) or one per
+    knot interval (K-1, 3).
 
     Returns ``dq`` (K-1, 4) knot-to-knot rotations, ``jac`` (K-1, 3, 12) the Jacobian of their rotation vector
     (right perturbation) with respect to ``(D row-major, b)``, and ``sub`` (K-1, step+1, 4) the cumulative
@@ -165,7 +169,8 @@ def preintegrate(t, gyro, D, b, knots, step):
     valid = idx <= knots[1:, None]
     idx = np.where(valid, idx, 1)
     dt = np.where(valid, t[idx] - t[idx - 1], 0.0)
-    omega = (gyro[idx] - b) @ Minv.T  # (n_int, step, 3) rad/s
+    b = np.asarray(b, dtype=float)
+    omega = (gyro[idx] - (b[:, None, :] if b.ndim == 2 else b)) @ Minv.T  # (n_int, step, 3) rad/s
     phi = omega * dt[..., None]
     E = qt.from_rotvec(phi)
     sub = np.empty((n_int, step + 1, 4))
@@ -375,15 +380,26 @@ def _functions(loss):
     return fg, hg, fm, hm
 
 
-def _assembly(K):
+def _layout(K, S):
+    """Indices in the decision vector x = (delta (3K), dD (9), db (3S), m_ned (3))."""
+    iD = 3 * K + np.arange(9)
+    ib = 3 * K + 9 + np.arange(3 * S).reshape(S, 3)
+    im = 3 * K + 9 + 3 * S + np.arange(3)
+    return iD, ib, im, 3 * K + 12 + 3 * S
+
+
+def _assembly(K, S, seg):
     """Sparsity (upper triangle) of the global Hessian and the 0/1 matrix that sums the stacked local Hessians
-    (gyro terms, measurement terms, prior, gauge; each local matrix column-major) into its nonzeros."""
-    n = 3 * K + 15
+    (gyro terms, measurement terms, prior, gauge, bias random walk; each local matrix column-major) into its
+    nonzeros.  ``seg`` (K-1,): the bias segment of each knot interval."""
+    iD, ib, im, n = _layout(K, S)
     k = np.arange(K - 1)
-    Gg = np.hstack([3 * k[:, None] + np.arange(6), np.broadcast_to(3 * K + np.arange(12), (K - 1, 12))])
+    Gg = np.hstack([3 * k[:, None] + np.arange(6), np.broadcast_to(iD, (K - 1, 9)), ib[seg]])
     k = np.arange(K)
-    Gm = np.hstack([3 * k[:, None] + np.arange(3), np.broadcast_to(3 * K + 12 + np.arange(3), (K, 3))])
-    blocks = [Gg, Gm, np.r_[0:3, 3 * K: 3 * K + 12][None, :], np.arange(3)[None, :]]
+    Gm = np.hstack([3 * k[:, None] + np.arange(3), np.broadcast_to(im, (K, 3))])
+    blocks = [Gg, Gm, np.r_[0:3, iD, ib[0]][None, :], np.arange(3)[None, :]]
+    if S > 1:
+        blocks.append(np.hstack([ib[:-1], ib[1:]]))
     rows, cols, pos = [], [], []
     offset = 0
     for G in blocks:
@@ -403,21 +419,33 @@ def _assembly(K):
     hess_sp = ca.Sparsity(n, n, colind.tolist(), ur.tolist())
     A = sp.csc_matrix((np.ones(len(pos)), (nz_of, pos)), shape=(len(uniq), offset))
     A_dm = ca.DM(ca.Sparsity(A.shape[0], A.shape[1], A.indptr.tolist(), A.indices.tolist()), A.data)
-    return hess_sp, A_dm, (ur, uc)
+    return hess_sp, A_dm
 
 
-def _build(n_knots, max_iter, tol, loss):
-    """The NLP for ``n_knots`` knots; cached by size.  Decision x = (delta (3K), dtheta (12), m_ned (3))."""
-    key = (n_knots, max_iter, tol, loss)
+def _param_size(K, S):
+    return _NPG * (K - 1) + _NPM * K + 15 + 225 + 3 + 1 + 1 + 3 + 4 * (S - 1)
+
+
+def _build(n_knots, seg, max_iter, tol, loss):
+    """The NLP for ``n_knots`` knots and bias segments ``seg`` (per knot interval); cached by size.
+
+    Decision x = (delta (3K), dD (9), db (3S), m_ned (3)); parameters p as laid out below and filled by
+    :func:`_solve_window`.
+    """
+    seg = np.asarray(seg, dtype=int)
+    S = int(seg.max()) + 1
+    key = (n_knots, S, seg.tobytes(), max_iter, tol, loss)
     if key in _SOLVER_CACHE:
         return _SOLVER_CACHE[key]
     fg, hg, fm, hm = _functions(loss)
     K = n_knots
-    X = ca.MX.sym("x", 3 * K + 15)
-    P = ca.MX.sym("p", _NPG * (K - 1) + _NPM * K + 15 + 225 + 3 + 1 + 1 + 3)
+    iD, ib, im, nx = _layout(K, S)
+    X = ca.MX.sym("x", nx)
+    P = ca.MX.sym("p", _param_size(K, S))
     dl = ca.reshape(X[: 3 * K], 3, K)
-    dth = X[3 * K: 3 * K + 12]
-    m = X[3 * K + 12:]
+    dD = X[int(iD[0]): int(iD[-1]) + 1]
+    DB = ca.reshape(X[int(ib[0, 0]): int(ib[-1, -1]) + 1], 3, S)
+    m = X[int(im[0]):]
     o = 0
     PG = ca.reshape(P[o: o + _NPG * (K - 1)], _NPG, K - 1); o += _NPG * (K - 1)
     PM = ca.reshape(P[o: o + _NPM * K], _NPM, K); o += _NPM * K
@@ -426,40 +454,48 @@ def _build(n_knots, max_iter, tol, loss):
     gauge_u = P[o: o + 3]; o += 3
     gauge_w = P[o]; o += 1
     grav = P[o]; o += 1
-    c = P[o: o + 3]
+    c = P[o: o + 3]; o += 3
+    e_rw = ca.reshape(P[o: o + 3 * (S - 1)], 3, S - 1); o += 3 * (S - 1)
+    w_rw = P[o: o + S - 1]
+    dth = ca.vertcat(ca.repmat(dD, 1, K - 1), DB[:, seg.tolist()] if S > 1 else ca.repmat(DB, 1, K - 1))
     gargs = (dl[:, :-1], dl[:, 1:], dth, PG)
     margs = (dl, m, grav, c, PM)
     rg = fg.map(K - 1)(*gargs)
     ra, rm, cm = fm.map(K)(*margs)
-    rp = W @ (e0 + ca.vertcat(dl[:, 0], dth))
+    rp = W @ (e0 + ca.vertcat(dl[:, 0], dD, DB[:, 0]))
     rgauge = gauge_w * ca.dot(gauge_u, dl[:, 0])
     f = 0.5 * (ca.sumsqr(rg) + ca.sumsqr(rp) + rgauge ** 2) + ca.sum2(cm)
+    if S > 1:
+        # bias random walk between consecutive segments
+        f = f + 0.5 * ca.sumsqr((e_rw + DB[:, 1:] - DB[:, :-1]) @ ca.diag(w_rw))
     # exact Hessian, assembled from the local Hessians (CasADi's own MX Hessian of the mapped graph is
     # correct but its construction grows quadratically with the number of knots)
-    hess_sp, A_dm, _ = _assembly(K)
+    hess_sp, A_dm = _assembly(K, S, seg)
     Hg_ex, Hg_gn = (h.map(K - 1)(*gargs) for h in hg)
     Hm_ex, Hm_gn = (h.map(K)(*margs) for h in hm)
     WtW = W.T @ W
     uu = gauge_w ** 2 * (gauge_u @ gauge_u.T)
+    C6 = np.kron(np.array([[1.0, -1.0], [-1.0, 1.0]]), np.eye(3)).reshape(-1, 1, order="F")
+    extra = [ca.vec(ca.DM(C6) @ (w_rw ** 2).T)] if S > 1 else []
 
     def assemble(Hg, Hm):
-        return ca.MX(hess_sp, A_dm @ ca.vertcat(ca.vec(Hg), ca.vec(Hm), ca.vec(WtW), ca.vec(uu)))
+        return ca.MX(hess_sp, A_dm @ ca.vertcat(ca.vec(Hg), ca.vec(Hm), ca.vec(WtW), ca.vec(uu), *extra))
 
     lam_f = ca.MX.sym("lam_f")
     lam_g = ca.MX.sym("lam_g", 0)
     hess_lag = ca.Function("hess_lag", [X, P, lam_f, lam_g], [lam_f * assemble(Hg_ex, Hm_ex)],
                            ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+    verbose = int(os.environ.get("SMOOTHER_IPOPT_PRINT", 0))
     opts = {
         "print_time": False,
         "hess_lag": hess_lag,
-        "ipopt.print_level": int(__import__("os").environ.get("SMOOTHER_IPOPT_PRINT", 0)),
+        "ipopt.print_level": verbose,
         "ipopt.sb": "yes",
-        "ipopt.print_timing_statistics": "yes" if __import__("os").environ.get("SMOOTHER_IPOPT_PRINT") else "no",
+        "ipopt.print_timing_statistics": "yes" if verbose else "no",
         "ipopt.max_iter": max_iter,
         "ipopt.tol": tol,
         "ipopt.acceptable_tol": 1e3 * tol,
         "ipopt.linear_solver": "mumps",
-        "ipopt.mumps_pivot_order": int(__import__("os").environ.get("SMOOTHER_MUMPS_ORDER", 7)),
     }
     solver = ca.nlpsol("smoother", "ipopt", {"x": X, "p": P, "f": f}, opts)
     res_fun = ca.Function("residuals", [X, P], [rg, ra, rm])
@@ -479,9 +515,12 @@ def _prior_weight(info):
 
 
 def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, step, field_ned, max_iter, tol,
-                  max_outer, lin_theta=None):
+                  max_outer, lin_theta=None, bias_segment=10.0):
     """One window.  Prior: information ``info_prior`` (15x15) of (attitude at the first knot as a perturbation
     of ``q0_prior``, theta) about (q0_prior, theta_prior); the attitude block is zero for the first window.
+    The bias is piecewise constant over segments of about ``bias_segment`` s joined by the random walk
+    ``cfg.bias_rw`` (one segment when it is 0); theta's bias is that of the first segment in the prior and of the
+    last segment in the result.
     Returns the solution and the marginal information of (attitude at the last knot, theta)."""
     t = log.t
     K = len(knots)
@@ -490,6 +529,18 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
     W = _prior_weight(info_prior)
     # first linearisation point: the initial trajectory's calibration (the EKF's) or the prior mean
     theta = theta_prior.copy() if lin_theta is None else np.asarray(lin_theta, float).copy()
+    dts = np.diff(t[knots])
+    if cfg.bias_rw > 0:
+        S = max(1, int(round((t[knots[-1]] - t[knots[0]]) / bias_segment)))
+    else:
+        S = 1
+    ints_per_seg = int(np.ceil((K - 1) / S))
+    seg = np.minimum(np.arange(K - 1) // ints_per_seg, S - 1)
+    S = int(seg.max()) + 1
+    tk_mid = 0.5 * (t[knots[:-1]] + t[knots[1:]])
+    seg_t = np.array([tk_mid[seg == j].mean() for j in range(S)])
+    Dv, bp = theta[:9].copy(), np.tile(theta[9:], (S, 1))
+    iD, ib, im, nx = _layout(K, S)
     qbar = qt.normalize(q_init)
     if q0_prior is not None:
         # continue the previous window: rotate the initial trajectory onto its last attitude
@@ -499,9 +550,9 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
     m = np.zeros(3) if not has_mag else (np.asarray(field_ned, float) if field_ned is not None else None)
     if cfg.robust_loss not in ("cauchy", "huber", "none"):
         raise ValueError(f"unknown robust loss {cfg.robust_loss!r}; use 'cauchy', 'huber' or 'none'")
-    solver, res_fun, gn_fun = _build(K, max_iter, tol, "cauchy" if cfg.robust_loss == "none" else cfg.robust_loss)
-    dts = np.diff(t[knots])
-    stats = {"iterations": 0, "outer": 0, "status": None, "n_knots": K, "ipopt_time": 0.0}
+    solver, res_fun, gn_fun = _build(K, seg, max_iter, tol,
+                                     "cauchy" if cfg.robust_loss == "none" else cfg.robust_loss)
+    stats = {"iterations": 0, "outer": 0, "status": None, "n_knots": K, "bias_segments": S, "ipopt_time": 0.0}
     # the EKF's norm gates on the samples (|a| against g, |m| against the reference field's magnitude)
     acc_ok = np.abs(np.linalg.norm(log.acc, axis=1) - cfg.gravity) < cfg.acc_gate
     mag_ok = None
@@ -516,8 +567,8 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
     chi2_3 = float(chi2.ppf(cfg.chi2_gate, 3))
     loss = "cauchy" if cfg.robust_loss == "none" else cfg.robust_loss
     for outer in range(max_outer):
-        D, b = theta[:9].reshape(3, 3), theta[9:]
-        dq, jac, sub = preintegrate(t, log.gyro, D, b, knots, step)
+        D = Dv.reshape(3, 3)
+        dq, jac, sub = preintegrate(t, log.gyro, D, bp[seg], knots, step)
         qs = _spread(qbar, dq, sub, knots, t, step)
         # sign continuity of consecutive nominal knots with the prediction
         A = qt.multiply(qt.conjugate(qbar[:-1]), qbar[1:])
@@ -539,18 +590,23 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
         gauge_u = Rbar[0].T @ np.array([0.0, 0.0, 1.0])
         gauge_w = 0.0 if (field_ned is not None and has_mag) or q0_prior is not None else 1e4
         e0 = np.concatenate([np.zeros(3) if q0_prior is None else
-                             -_chart_inv(qt.multiply(qt.conjugate(qbar[0]), q0_prior)), theta - theta_prior])
+                             -_chart_inv(qt.multiply(qt.conjugate(qbar[0]), q0_prior)),
+                             Dv - theta_prior[:9], bp[0] - theta_prior[9:]])
+        seg_dt = np.diff(seg_t)
+        w_rw = 1.0 / (cfg.bias_rw * np.sqrt(seg_dt)) if S > 1 else np.zeros(0)
+        e_rw = np.diff(bp, axis=0)
 
         def params(mask_a, mask_m, lam_):
             PM = np.hstack([Rbar.transpose(0, 2, 1).reshape(-1, 9), abar, (w_a * mask_a)[:, None],
                             mbar, (w_m * mask_m)[:, None]])
             return np.concatenate([PG.ravel(), PM.ravel(), e0, W.T.ravel(), gauge_u,
-                                   [gauge_w], [cfg.gravity], [cfg.acc_robust, cfg.mag_robust, lam_]])
+                                   [gauge_w], [cfg.gravity], [cfg.acc_robust, cfg.mag_robust, lam_],
+                                   e_rw.ravel(), w_rw])
 
         p = params(inl_a, inl_m, lam)
-        x0 = np.concatenate([np.zeros(3 * K + 12), m])
-        lbx = np.full(3 * K + 15, -np.inf)
-        ubx = np.full(3 * K + 15, np.inf)
+        x0 = np.concatenate([np.zeros(nx - 3), m])
+        lbx = np.full(nx, -np.inf)
+        ubx = np.full(nx, np.inf)
         if field_fixed:
             lbx[-3:] = ubx[-3:] = m
         t0 = time.perf_counter()
@@ -568,10 +624,11 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
                                        f"{st.get('iter_count')} iterations (relinearisation {outer + 1})", stats)
         x = np.asarray(sol["x"]).ravel()
         delta = x[: 3 * K].reshape(K, 3)
-        dth = x[3 * K: 3 * K + 12]
+        dth = x[3 * K: nx - 3]  # dD and every segment's db
         qbar = qt.normalize(qt.multiply(qbar, _chart(delta)))
-        theta = theta + dth
-        m = x[3 * K + 12:]
+        Dv = Dv + x[iD]
+        bp = bp + x[ib]
+        m = x[im]
         stats["last_step"] = float(max(np.abs(dth).max(), np.abs(delta).max()))
         stats.setdefault("steps", []).append((int(st.get("iter_count", 0)), float(np.abs(dth).max()),
                                               float(np.abs(delta).max())))
@@ -594,8 +651,12 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
     wm = inl_m * (lam * _irls_weight(np.sum(rm**2, axis=1), cfg.mag_robust, loss) + 1 - lam) * (w_m > 0)
     Hu = _to_scipy(gn_fun(x, p))
     H = (Hu + sp.triu(Hu, 1).T).tocsc()
-    nuis = np.r_[0: 3 * K - 3, (3 * K + 12 + np.arange(3)) if not field_fixed else np.array([], int)].astype(int)
-    cal_idx = np.r_[3 * K - 3: 3 * K + 12]  # attitude at the last knot, then theta
+    cal_idx = np.r_[3 * K - 3: 3 * K, iD, ib[-1]]  # attitude at the last knot, D, the last segment's b
+    keep = np.ones(nx, bool)
+    keep[cal_idx] = False
+    if field_fixed:
+        keep[im] = False
+    nuis = np.flatnonzero(keep)
     Haa = H[nuis][:, nuis].tocsc()
     Hab = H[nuis][:, cal_idx].toarray()
     Hbb = H[cal_idx][:, cal_idx].toarray()
@@ -603,11 +664,12 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
     S = Hbb - Hab.T @ lu.solve(Hab)
     S = 0.5 * (S + S.T)
     cov_post = np.linalg.inv(S)[3:, 3:]
-    D, b = theta[:9].reshape(3, 3), theta[9:]
-    dq, jac, sub = preintegrate(t, log.gyro, D, b, knots, step)
+    theta = np.concatenate([Dv, bp[-1]])
+    dq, jac, sub = preintegrate(t, log.gyro, Dv.reshape(3, 3), bp[seg], knots, step)
     quat = _spread(qbar, dq, sub, knots, t, step)
     resid = {"gyro": rg, "acc": ra, "acc_weight": wa, "mag": rm if has_mag else None,
              "mag_weight": wm if has_mag else None}
+    stats["bias_path"] = (seg_t, bp)
     return theta, 0.5 * (cov_post + cov_post.T), qbar, quat, (m if has_mag else None), resid, stats, S
 
 
@@ -656,7 +718,7 @@ def smooth_after_ekf(log, start, noise, ekf_quat, ekf_calibration, mag_field_ned
 
 def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig | None = None, *,
            attitude_init="ekf", linearize_about=None, mag_field_ned=None, knot_interval=0.1, max_window=600.0,
-           max_iter=100, tol=1e-8, max_outer=6, init_tau=1.0):
+           max_iter=100, tol=1e-8, max_outer=6, init_tau=1.0, bias_segment=10.0):
     """Batch MAP estimate of the attitude trajectory and of a constant gyro calibration (D, b) over ``log``.
 
     Parameters
@@ -690,6 +752,10 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
     max_iter, tol : IPOPT's iteration limit and tolerance; max_outer: relinearisations per window.
     init_tau : float
         Time constant of the default initial complementary filter, s.
+    bias_segment : float
+        With ``config.bias_rw > 0`` the bias is piecewise constant over segments of about this many seconds,
+        consecutive segments tied by the random walk; the returned calibration holds the last segment's bias
+        (the bias at the end of the log, as the EKF's final estimate) and ``bias_path`` all of them.
 
     Returns
     -------
@@ -719,6 +785,7 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
     info = np.zeros((15, 15))
     info[3:, 3:] = np.linalg.inv(cov)
     q_last = None
+    bias_t, bias_b = [], []
     for w in range(n_win):
         lo, hi = bounds[w], bounds[w + 1] + 1
         sub_log = log.slice(lo, hi)
@@ -741,8 +808,11 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
             q_init = _initial_attitude(sub_log, dq0, knots, step, init_tau, mag_field_ned)
         theta, cov, qk, qw, m_field, res, st, info = _solve_window(
             sub_log, theta, info, q_last, cfg, q_init, knots, step, mag_field_ned, max_iter, tol, max_outer,
-            lin_theta)
+            lin_theta, bias_segment)
         q_last = qk[-1]
+        bias_t.append(st["bias_path"][0])
+        bias_b.append(st["bias_path"][1])
+        del st["bias_path"]
         st["samples"] = (int(lo), int(hi))
         windows.append(st)
         quat[lo:hi] = qw
@@ -767,4 +837,4 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
     res_out.setdefault("mag", None)
     res_out.setdefault("mag_weight", None)
     return SmootherResult(cal, log.t.copy(), quat, np.concatenate(knot_t), np.concatenate(knot_q), m_field,
-                          res_out, stats)
+                          res_out, stats, {"t": np.concatenate(bias_t), "b": np.concatenate(bias_b)})

@@ -202,3 +202,25 @@ def test_refine_command_with_smoother(tmp_path, capsys, monkeypatch):
     assert main(args + ["--out", str(tmp_path / "fail.json"), "--smoother"]) == 3
     assert not (tmp_path / "fail.json").exists()
     assert "the batch smoother did not converge" in capsys.readouterr().err
+
+
+def test_drifting_bias_is_tracked_by_segments():
+    """Bias random walk 1e-5 rad/s/sqrt(s) (the sim's and NoiseConfig's default): the smoother's bias is
+    piecewise constant over ~10 s segments tied by the random walk; the result's b is the final segment's and
+    is consistent with the true bias at the end of the log."""
+    rng = np.random.default_rng(41)
+    truth0 = random_calibration(rng)
+    log = simulate_flight(duration=60.0, truth=truth0, rng=rng, bias_rw=3e-5)
+    cfg = NoiseConfig(bias_rw=3e-5)
+    res = smooth(log, PRIOR, cfg, mag_field_ned=FIELD_NED)
+    assert res.bias_path["b"].shape == (6, 3) and res.stats["windows"][0]["bias_segments"] == 6
+    truth_end = GyroCalibration(truth0.matrix, log.truth["gyro_bias"][-1])
+    z = (res.calibration.vector - truth_end.vector) / res.calibration.std
+    assert np.all(np.abs(z) < 3.0), z
+    # the path follows the true bias at the segment centres
+    true_b = np.array([log.truth["gyro_bias"][np.searchsorted(log.t, t)] for t in res.bias_path["t"]])
+    assert np.sqrt(np.mean((res.bias_path["b"] - true_b) ** 2)) < 3 * res.calibration.std[9:].max()
+    # a constant-bias smoother on the same log is worse at the end
+    res_c = smooth(log, PRIOR, NoiseConfig(bias_rw=0.0), mag_field_ned=FIELD_NED)
+    assert res_c.bias_path["b"].shape == (1, 3)
+    assert res.calibration.errors(truth_end)["e_b"] < res_c.calibration.errors(truth_end)["e_b"]
