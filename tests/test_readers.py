@@ -39,12 +39,13 @@ def test_detect_format(path, fmt):
 
 
 def test_every_fixture_has_licence_and_attribution():
-    for name in ("fusion", "px4_ulog", "broad", "vqf", "imu_tk_xsens", "imucal_ferraris"):
-        files = os.listdir(os.path.join(DATA, name))
-        assert any(f.upper().startswith("LICEN") or f.endswith(".license") for f in files), name
-        assert "ATTRIBUTION.md" in files, name
-        data = [f for f in files if not f.endswith((".md", ".license")) and not f.startswith("LICEN")]
-        assert data and all(os.path.getsize(os.path.join(DATA, name, f)) < 500_000 for f in data)
+    for path in (FUSION, ULOG, BROAD, VQF, XSENS_GYRO, XSENS_ACC, FERRARIS):
+        folder = os.path.dirname(path)
+        files = os.listdir(folder)
+        assert any(f.upper().startswith("LICEN") or f.endswith(".license") for f in files), folder
+        assert os.path.basename(path) in open(os.path.join(folder, "ATTRIBUTION.md")).read(), path
+        # the ULog cannot be cut (see its ATTRIBUTION.md); every other fixture stays under 300 kB
+        assert os.path.getsize(path) < (500_000 if path == ULOG else 300_000), path
 
 
 def test_fusion_columns_and_units():

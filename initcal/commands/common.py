@@ -32,8 +32,8 @@ def parse_columns(text):
 
 def read_log(args):
     """Read args.log with the shared options through :func:`initcal.readers.read_log` (format from --format or
-    from the file); the readers' unit and timing warnings are printed to stderr unless --quiet."""
-    import sys
+    from the file).  The readers' unit and timing warnings are kept in ``log.meta["warnings"]``; a command
+    shows them with :func:`print_warnings` (``report`` puts them in its summary)."""
     import warnings
 
     from ..readers import read_log as read_any
@@ -45,7 +45,12 @@ def read_log(args):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         log = read_any(args.log, getattr(args, "format", None), **options)
-    if not getattr(args, "quiet", False):
-        for w in log.meta.get("warnings", []):
-            print(f"gyrocal: warning: {w}", file=sys.stderr)
     return log
+
+
+def print_warnings(log, stream=None):
+    """Print the reader's plausibility warnings (``log.meta["warnings"]``) as ``gyrocal: warning: ...`` lines."""
+    import sys
+
+    for w in log.meta.get("warnings", []):
+        print(f"gyrocal: warning: {w}", file=stream or sys.stderr)

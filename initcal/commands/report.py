@@ -38,9 +38,7 @@ def run(args):
     from ..atomic import write_text
     from ..model import GyroCalibration
 
-    import argparse
-
-    log = read_log(argparse.Namespace(**{**vars(args), "quiet": True}))  # warnings go into the summary
+    log = read_log(args)  # its warnings go into the summary
     cal, acc_section = None, None
     if args.cal:
         import json
