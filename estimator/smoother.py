@@ -14,35 +14,48 @@ Model (frames: world = NED, body = sensor; quaternions body->NED, scalar first; 
   3-vector and not a unit quaternion with a norm constraint: no constraints (IPOPT solves an unconstrained
   problem, the Hessian is that of a least-squares cost), no sign ambiguity and the minimal 3 degrees of freedom,
   so the Hessian at the optimum is invertible and gives the covariance directly.
-* **Gyro between knots.**  The raw gyro samples in ``[t_k, t_{k+1})`` are preintegrated (zero-order hold, the
-  real dt) through the current calibration ``thetabar = (D, b)`` into ``dQ_k`` together with its Jacobian
-  ``J_k`` (3x12) with respect to ``theta`` (on-manifold preintegration), so that
-  ``dQ_k(theta) ≈ dQ_k ⊗ E(J_k (theta - thetabar))``.  Residual:
-  ``r_g = 2 vec( (q_k ⊗ dQ_k(theta))^* ⊗ q_{k+1} ) / (gyro_noise sqrt(t_{k+1} - t_k))``.
+* **Gyro between knots.**  The raw gyro samples of ``(t_k, t_{k+1}]`` are preintegrated (zero-order hold
+  ending at each sample, the real dt; the convention of :mod:`sim.flight` and the EKF) through the current
+  calibration ``thetabar = (D, b)`` into ``dQ_k`` together with its Jacobian ``J_k`` (3x12) with respect to
+  ``theta`` (on-manifold preintegration), so that ``dQ_k(theta) ≈ dQ_k ⊗ E(J_k (theta - thetabar))``.
+  Residual: ``r_g = D 2 vec( (q_k ⊗ dQ_k(theta))^* ⊗ q_{k+1} ) / (gyro_noise sqrt(t_{k+1} - t_k))`` (the gyro
+  noise is white in the output unit, so the rate error ``inv(D) n`` is whitened by ``D``).
   The linearisation in ``theta`` is removed by relinearisation: after each IPOPT solve the nominal trajectory
   and ``thetabar`` move to the solution and the gyro is preintegrated again, until the step is negligible
-  (``outer`` iterations, usually 2-3).  At the fixed point the model is the full nonlinear one.
-* **Accelerometer** (gravity direction) and **magnetometer** (field in NED) at each knot: the samples within
-  half a knot interval of ``t_k`` are rotated into the knot's body frame with the nominal sub-knot attitude
-  and averaged; residuals ``(abar_k - R_k^T (0, 0, -g)) / (acc_noise / sqrt(n_k))`` and
-  ``(mbar_k - R_k^T m_ned) / (mag_noise / sqrt(n_k))`` under a pseudo-Huber loss
-  ``rho(r) = 2 c^2 (sqrt(1 + |r|^2/c^2) - 1)`` (``c = NoiseConfig.acc_huber`` / ``mag_huber``, in standard
-  deviations) that bounds the influence of linear acceleration and magnetic disturbances.
+  (``outer`` iterations, usually 3).  At the fixed point the model is the full nonlinear one.
+* **Accelerometer** (gravity direction) and **magnetometer** (field in NED) at each knot: the samples of the
+  knot's window (those nearer to it than to its neighbours) that pass the EKF's norm gates (``acc_gate``,
+  ``mag_gate_rel``) are rotated into the knot's body frame with the nominal sub-knot attitude and averaged;
+  residuals ``(abar_k - R_k^T (0, 0, -g)) / sqrt(acc_noise^2 / n_k + acc_motion^2)`` and
+  ``(mbar_k - R_k^T m_ned) / sqrt(mag_noise^2 / n_k + mag_disturbance^2)`` (the EKF's measurement noise).
+  Robust loss: the first solve uses ``rho(s) = c^2 log(1 + s/c^2)`` (Cauchy, ``NoiseConfig.robust_loss``,
+  ``c = acc_robust`` / ``mag_robust`` standard deviations; "huber" for pseudo-Huber), which switches off linear
+  acceleration and magnetic disturbances; then (``robust_refit``) the knots whose residual fails the
+  chi-square gate ``chi2_gate`` are dropped and the rest refitted by plain least squares, so that inliers keep
+  their full weight.
 * **Field.**  ``m_ned`` given (absolute heading) or estimated (3 unknowns); when it is estimated or there is no
   magnetometer, the heading of the whole trajectory is a gauge freedom, fixed by holding the first knot's
   rotation about the vertical at the initial trajectory's heading.
-* **Prior** on ``theta`` from a :class:`~initcal.model.GyroCalibration` and its covariance (a stated broad
-  prior, 0.05 per entry of D and 0.05 output unit for b, the EKF's, when it has none).
-* **Noise** parameters: :class:`estimator.config.NoiseConfig`, the same the EKF uses.  ``D`` and ``b`` are
-  constant over the log (``matrix_rw``/``bias_rw`` are not used inside one window).
+* **Calibration.**  ``D`` constant; ``b`` constant when ``NoiseConfig.bias_rw`` is 0, otherwise piecewise
+  constant over segments of ``bias_segment`` s (default 10 s) with the random-walk prior
+  ``b_{j+1} - b_j ~ N(0, bias_rw^2 dt)`` between them; the result's ``b`` is the last segment's (the bias at the
+  end of the log, as the EKF's final estimate).  ``matrix_rw`` is not used (D constant).
+* **Prior** on ``(D, b at the start)`` from a :class:`~initcal.model.GyroCalibration` and its covariance (a
+  stated broad prior, 0.05 per entry of D and 0.05 output unit for b, the EKF's, when it has none).
+* **Noise** parameters: :class:`estimator.config.NoiseConfig`, the same object the EKF uses.
 
-Covariance: Gauss-Newton ``H = J^T W J`` of the whitened residuals at the optimum (``W`` the pseudo-Huber IRLS
-weights), marginalised onto the 12 calibration parameters by the Schur complement (sparse LU of the attitude
-block).
+Solver: IPOPT through CasADi's ``nlpsol`` with exact derivatives: the gradient by CasADi's AD of the mapped
+per-knot residual functions, the Hessian of the Lagrangian assembled from the exact local Hessians of each
+term (CasADi SX, mapped over the knots) into the global sparse pattern (CasADi's own MX Hessian of the mapped
+graph is the same matrix but takes minutes to construct for thousands of knots).
+
+Covariance: Gauss-Newton ``H = J^T W J`` of the whitened residuals at the optimum (``W`` the robust weights; 0/1
+after the refit), marginalised onto (D, b) by the Schur complement (sparse LU of the rest).
 
 Long logs: the log is cut into windows of at most ``max_window`` seconds (default 600 s); the windows are solved
-in order and each window's posterior ``(theta, covariance)`` is the next window's prior, so the last window's
-calibration carries the information of the whole log while memory stays that of one window.  Attitude is
+in order and each window's prior is the previous window's marginal information of (attitude at its last knot,
+D, b), so the chained calibration equals the one-shot answer to a small fraction of a sigma while memory stays
+that of one window (the attitude of an earlier window does not see later windows' data).  Attitude is
 returned for every sample (the knots, with the gyro integrated between them and the knot-to-knot residual
 spread linearly over the interval).
 
@@ -74,7 +87,11 @@ from .config import NoiseConfig
 
 #: Broad prior used when the initial calibration has no covariance: std of each entry of D, and of b.
 BROAD_PRIOR_STD = (0.05, 0.05)
-_ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+#: IPOPT statuses taken as a finished solve.  "Search_Direction_Becomes_Too_Small" is IPOPT's "the step is below
+#: machine precision relative to x": at the optimum to the precision the data allow (seen on real logs with
+#: tol 1e-8); the relinearisation test (steps of D, b and attitude) still has to pass before anything is
+#: returned.
+_ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small")
 _UP = np.array([0.0, 0.0, -1.0])
 
 
@@ -579,12 +596,16 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
         Rbar = qt.to_matrix(qbar)
         a_w, n_a = _window_mean(qt.rotate(qs, log.acc), knots, acc_ok)
         abar = np.einsum("kji,kj->ki", Rbar, a_w)
-        w_a = np.sqrt(n_a) / cfg.acc_noise
+        # as the EKF: white noise averaged down, unmodelled motion / field error not
+        acc_motion = float(getattr(cfg, "acc_motion", 0.0))
+        w_a = np.where(n_a > 0, 1.0 / np.sqrt(cfg.acc_noise**2 / np.maximum(n_a, 1) + acc_motion**2), 0.0)
         if has_mag:
             m_w, n_m = _window_mean(qt.rotate(qs, log.mag), knots, mag_ok)
             if m is None:
                 m = m_w[n_m > 0].mean(axis=0)
-            mbar, w_m = np.einsum("kji,kj->ki", Rbar, m_w), np.sqrt(n_m) / cfg.mag_noise
+            mag_dist = float(getattr(cfg, "mag_disturbance", 0.0))
+            w_m = np.where(n_m > 0, 1.0 / np.sqrt(cfg.mag_noise**2 / np.maximum(n_m, 1) + mag_dist**2), 0.0)
+            mbar = np.einsum("kji,kj->ki", Rbar, m_w)
         else:
             mbar, w_m = np.zeros((K, 3)), np.zeros(K)
         gauge_u = Rbar[0].T @ np.array([0.0, 0.0, 1.0])
