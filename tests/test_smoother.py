@@ -224,3 +224,30 @@ def test_drifting_bias_is_tracked_by_segments():
     res_c = smooth(log, PRIOR, NoiseConfig(bias_rw=0.0), mag_field_ned=FIELD_NED)
     assert res_c.bias_path["b"].shape == (1, 3)
     assert res.calibration.errors(truth_end)["e_b"] < res_c.calibration.errors(truth_end)["e_b"]
+
+
+def test_robust_loss_is_what_keeps_acceleration_bursts_out(flight):
+    log, truth, res, _, _ = flight
+    z_robust = np.abs((res.calibration.vector - truth.vector) / res.calibration.std).max()
+    plain = smooth(log, PRIOR, NoiseConfig(robust_loss="none"), mag_field_ned=FIELD_NED)
+    z_plain = np.abs((plain.calibration.vector - truth.vector) / plain.calibration.std).max()
+    assert z_robust < 3.0 < z_plain  # least squares (norm gate only) is biased far outside its own 3 sigma
+    assert _rmse_deg(plain.quat, log.truth["quat"]) > 3 * _rmse_deg(res.quat, log.truth["quat"])
+
+
+def test_hover_does_not_invent_matrix_information():
+    rng = np.random.default_rng(3)
+    truth = random_calibration(rng)
+    log = simulate_flight(duration=60.0, truth=truth, rng=rng, bias_rw=0.0, kind="hover")
+    res = smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED)
+    ratio = res.calibration.std / PRIOR.std
+    assert np.all(ratio[:9] > 0.9), ratio  # D: rates ~0, the prior is all there is
+    assert np.all(ratio[9:] < 0.05), ratio  # b: well determined at rest
+    z = (res.calibration.vector - truth.vector) / res.calibration.std
+    assert np.all(np.abs(z) < 3.0), z
+
+
+def test_relinearisation_that_does_not_settle_raises():
+    log, _ = _flight(9, duration=20.0)
+    with pytest.raises(SmootherNotConverged, match="relinearisation did not settle in 1 iterations"):
+        smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, max_outer=1, attitude_init="complementary")
