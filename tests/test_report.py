@@ -200,3 +200,22 @@ def test_format_option_and_unit_warnings_in_the_summary(capsys, tmp_path):
     code, out, err = report(capsys, os.path.join(DATA, "vqf/imu_data.npz"), "--gyro-unit", "deg/s",
                             "--out", tmp_path / "d")
     assert code == 2 and "option(s) gyro_unit (--gyro-unit) do not apply to the npz format" in err
+
+
+def test_report_counts_log_with_a_full_cal_json(capsys, tmp_path):
+    """Xsens counts (imu_tk fixture) with a CAL.json holding the datasheet gyro and accelerometer calibration:
+    the accelerometer section is used, gravity comes out at |g|, and the gyro is integrated through --cal."""
+    from initcal.accelcal import AccelCalibration
+
+    gyro = GyroCalibration(np.diag([4778.0, 4758.0, 4766.0]), [32768.0, 32466.0, 32485.0], unit="counts")
+    acc = AccelCalibration(np.eye(3), 1.0 / np.array([415.0, 413.0, 415.0]), [33123.0, 33276.0, 32360.0])
+    cal = tmp_path / "cal.json"
+    cal.write_text(gyro.to_json(accelerometer=acc.to_dict()))
+    code, out, err = report(capsys, os.path.join(DATA, "imu_tk_xsens/xsens_gyro_cut.txt"), "--cal", cal,
+                            "--nominal-scale", 4767, "--out", tmp_path / "r")
+    assert code == 0, err
+    assert "accelerometer in counts: calibrated for this report (the CAL.json accelerometer section)" in out
+    g = float(out.split("median |acc| ")[1].split()[0])
+    assert abs(g - 9.81) < 0.1  # the datasheet values put |g| within 1 %
+    for f in ("overview.png", "attitude.png"):
+        check_png(tmp_path / "r" / f)
