@@ -22,6 +22,8 @@ class NoiseConfig:
         m/s^2, added to its noise without averaging down (0 for a vehicle that moves at constant velocity
         between gated bursts; ~0.1 for hand-held motion);
     mag_noise: magnetometer white noise std per sample, in the magnetometer's unit;
+    mag_disturbance: std of the unmodelled field error in a magnetometer update (residual hard/soft iron,
+        indoor field gradients), magnetometer unit, added without averaging down (0 in simulation);
     mag_gate_rel: accept a magnetometer update only when | |m| - |m_ref| | < mag_gate_rel * |m_ref|;
     chi2_gate: innovation chi-square gate probability (e.g. 0.999) applied to both updates;
     gravity: |g|, m/s^2;
@@ -41,6 +43,7 @@ class NoiseConfig:
     acc_gate: float = 0.5
     acc_motion: float = 0.0
     mag_noise: float = 0.5
+    mag_disturbance: float = 0.0
     mag_gate_rel: float = 0.15
     chi2_gate: float = 0.999
     gravity: float = 9.80665

@@ -31,9 +31,9 @@ pass the norm gate ``| |a_k| - g | < acc_gate`` and ``m_w = mean_k R(q_k) m_k`` 
 with ``| |m_k| - |m_ref| | < mag_gate_rel |m_ref|``.  With ``R(q) R(q_true)^T = Exp(-eps) ~ I - [eps]x``::
 
     accelerometer:  y = f_w - v,  v = -g_ned = (0, 0, -g),  H = [[v]x, 0, 0],  R = (acc_noise^2/n + acc_motion^2) I3
-    magnetometer ("field"):   y = m_w - m_ref,              H = [[m_ref]x, 0, 0],   R = mag_noise^2/n I3
+    magnetometer ("field"):   y = m_w - m_ref,   H = [[m_ref]x, 0, 0],   R = (mag_noise^2/n + mag_disturbance^2) I3
     magnetometer ("heading"): y = angle about down from horizontal(m_w) to horizontal(m_ref),
-                              H = [0 0 1, 0, 0],  R = mag_noise^2 / (n |m_ref,h|^2)
+                              H = [0 0 1, 0, 0],  R = (mag_noise^2/n + mag_disturbance^2) / |m_ref,h|^2
 
 (innovations are in NED, rad for the heading).  Each update is gated by its normalised innovation squared
 ``y^T S^-1 y < chi2.ppf(chi2_gate, dim y)`` and applied in Joseph form,
@@ -96,7 +96,16 @@ class EKFOptions:
     ``s_i = ws_i^2 / (ws_i^2 + c^2 sigma_w^2)`` per body axis, ``ws`` the nominal rate smoothed with time
     constant ``jacobian_tau`` (s) so that the factor depends little on the sample's own noise, removes it at
     rest; it changes F by < 0.1 % for rates above ~0.1 rad/s per axis with the default noise at 100 Hz;
-    0 disables it.
+    0 disables it;
+    recover_after: s of consecutive accelerometer updates that pass the norm gate (at least half of their
+    samples) but fail the chi-square gate, after which the filter declares its attitude lost (a gyro fault
+    such as a spike or a stuck axis, which the gates cannot see, has moved it away from gravity) and re-opens
+    the attitude covariance to ``recover_std`` (rad, 1-sigma about each axis; the cross-covariance with D and b
+    is dropped) so that the current and following updates re-anchor it; flagged ``attitude_reset`` in
+    ``last`` and in the batch result, counted in ``n_updates["attitude_resets"]``; 0 disables it;
+    recover_min_deg: the reset happens only when the world-frame specific force averaged over those rejected
+    updates is more than this many degrees from "up" (linear acceleration averages out, a lost attitude
+    does not).
     """
 
     update_every: int | None = None
@@ -109,6 +118,10 @@ class EKFOptions:
     prior_bias_std: float = 0.05
     jacobian_shrink: float = 3.0
     jacobian_tau: float = 0.1
+    recover_after: float = 10.0
+    recover_std: float = 0.5
+    recover_min_deg: float = 5.0
+    recover_realign_deg: float = 15.0
 
 
 def quat_exp(x, y, z):
@@ -195,11 +208,11 @@ def mag_measurement(m_sum, n, m_ref, mode, noise: NoiseConfig):
     """
     z = m_sum / n
     if mode == "field":
-        return z, z - m_ref, skew3(m_ref), (noise.mag_noise**2 / n) * np.eye(3)
+        return z, z - m_ref, skew3(m_ref), (noise.mag_noise**2 / n + noise.mag_disturbance**2) * np.eye(3)
     cross = z[0] * m_ref[1] - z[1] * m_ref[0]
     dot = z[0] * m_ref[0] + z[1] * m_ref[1]
     h2 = m_ref[0] ** 2 + m_ref[1] ** 2
-    return z, np.array([math.atan2(cross, dot)]), np.array([[0.0, 0.0, 1.0]]), np.array([[noise.mag_noise**2 / (n * h2)]])
+    return z, np.array([math.atan2(cross, dot)]), np.array([[0.0, 0.0, 1.0]]), np.array([[(noise.mag_noise**2 / n + noise.mag_disturbance**2) / h2]])
 
 
 def triad(acc, mag=None, mag_ref=None):
@@ -290,7 +303,8 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self.mag_n = 0
         self.last = {}  # outcome of the last update interval (innovations, NIS, flags)
         self.n_samples = 0
-        self.n_updates = {"acc": 0, "mag": 0, "acc_rejected": 0, "mag_rejected": 0}
+        self.n_updates = {"acc": 0, "mag": 0, "acc_rejected": 0, "mag_rejected": 0, "attitude_resets": 0}
+        self._clear_rejected()  # rejected accelerometer intervals since the last accepted one (recover_after)
         self._sync_x()
         self.x_prior = self.x.copy()
         self.x_post = self.x.copy()
@@ -474,13 +488,21 @@ class GyroCalEKF(ExtendedKalmanFilter):
         Clears the pending sums; returns ``(stacked, last)`` with ``last`` the per-sensor outcome.
         """
         last = {"acc_y": None, "acc_nis": np.nan, "acc_used": False, "acc_n": self.acc_n,
-                "mag_y": None, "mag_nis": np.nan, "mag_used": False, "mag_n": self.mag_n}
+                "mag_y": None, "mag_nis": np.nan, "mag_used": False, "mag_n": self.mag_n, "attitude_reset": False}
         parts = []
         Paa = self.P[ATT, ATT]
         if self.acc_n > 0:
             z, y, Ha, R = acc_measurement(self.acc_sum, self.acc_n, self.noise)
             nis = float(y @ inv_small(Ha @ Paa @ Ha.T + R) @ y)
             ok = nis < self._chi2_3
+            if not ok and self._lost_attitude():
+                z, y, Ha, R = acc_measurement(self.acc_sum, self.acc_n, self.noise)
+                Paa = self.P[ATT, ATT]
+                nis = float(y @ inv_small(Ha @ Paa @ Ha.T + R) @ y)
+                ok = nis < self._chi2_3
+                last["attitude_reset"] = True
+            if ok:
+                self._clear_rejected()
             last.update(acc_y=y, acc_nis=nis, acc_used=ok)
             self.n_updates["acc" if ok else "acc_rejected"] += 1
             if ok:
@@ -510,6 +532,66 @@ class GyroCalEKF(ExtendedKalmanFilter):
         R[:m1, :m1] = R1
         R[m1:, m1:] = R2
         return (np.concatenate([z1, z2]), np.concatenate([y1, y2]), np.concatenate([H1, H2]), R), last
+
+    def _lost_attitude(self):
+        """Count a chi-square rejection of a norm-gated accelerometer update; after ``recover_after`` s of them
+        decide whether the attitude is lost (see :class:`EKFOptions`) and if so return True.
+
+        Over those seconds the world-frame specific force (and field) of the rejected intervals is averaged:
+        linear acceleration averages out, an attitude error does not.  When that average is more than
+        ``recover_min_deg`` from "up", the error is too large for the small-angle measurement model, so it is
+        corrected in closed form: the nominal attitude is turned (in NED) by the rotation that takes the
+        averaged specific force onto "up" and, with magnetometer samples, about "down" by the angle from the
+        horizontal of the averaged field to that of ``mag_ref``; the pending averages are turned with it and the
+        attitude covariance re-opened to ``recover_std`` (rad, cross terms dropped).
+        """
+        o = self.options
+        if o.recover_after <= 0 or self.acc_n < max(1, self.count // 2):
+            return False
+        self._acc_rejected_samples += self.count
+        self._rejected_sums[0] += self.acc_sum
+        self._rejected_sums[1] += self.mag_sum
+        self._rejected_counts[0] += self.acc_n
+        self._rejected_counts[1] += self.mag_n
+        if self._acc_rejected_samples < o.recover_after * self.rate:
+            return False
+        f = self._rejected_sums[0] / self._rejected_counts[0]
+        mag_n = self._rejected_counts[1]
+        m_avg = self._rejected_sums[1] / mag_n if mag_n else None
+        self._clear_rejected()
+        up = np.array([0.0, 0.0, -1.0])
+        axis = np.cross(f, up)
+        s_ang = math.sqrt(float(axis @ axis))
+        ang = math.atan2(s_ang, float(f @ up))
+        if math.degrees(ang) < o.recover_min_deg:
+            return False
+        self.n_updates["attitude_resets"] += 1
+        self.P[ATT, :] = 0.0
+        self.P[:, ATT] = 0.0
+        if math.degrees(ang) < o.recover_realign_deg:
+            # within the small-angle model: re-open the covariance to the size of the evidence
+            self.P[ATT, ATT] = max(2.0 * ang, self.options.init_tilt_std) ** 2 * np.eye(3)
+            return True
+        eps = axis * (ang / s_ang) if s_ang > 1e-12 else np.zeros(3)
+        if m_avg is not None and self.mag_ref is not None and self.options.mag_mode != "off":
+            m = quat_matrix(quat_exp(*eps)) @ m_avg
+            r = self.mag_ref
+            psi = math.atan2(m[0] * r[1] - m[1] * r[0], m[0] * r[0] + m[1] * r[1])
+            dq = quat_mul(quat_exp(0.0, 0.0, psi), quat_exp(*eps))
+        else:
+            dq = quat_exp(*eps)
+        self.q = quat_mul(dq, self.q)
+        Rc = quat_matrix(dq)
+        self.acc_sum = Rc @ self.acc_sum
+        self.mag_sum = Rc @ self.mag_sum
+        self.P[ATT, ATT] = o.recover_std**2 * np.eye(3)
+        self._sync_x()
+        return True
+
+    def _clear_rejected(self):
+        self._acc_rejected_samples = 0
+        self._rejected_sums = [np.zeros(3), np.zeros(3)]
+        self._rejected_counts = [0, 0]
 
     def measurement_update(self):
         """The joint accelerometer + magnetometer update from the pending averages (reference path, dense

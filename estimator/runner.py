@@ -41,7 +41,9 @@ class EKFResult(TypedDict):
     interval closed on this sample; acc_innovation (N, 3) m/s^2 in NED and mag_innovation (N, 3) (field
     mode: NED, magnetometer unit; heading mode: rad in column 0, NaN in 1-2), NaN where no update ran;
     acc_nis, mag_nis (N,) normalised innovation squared; acc_used, mag_used (N,) bool, the update passed the
-    chi-square gate; acc_samples, mag_samples (N,) int, samples of the interval that passed the norm gate.
+    chi-square gate; acc_samples, mag_samples (N,) int, samples of the interval that passed the norm gate;
+    attitude_reset (N,) bool, the filter declared its attitude lost and re-opened its covariance
+    (``EKFOptions.recover_after``).
     """
 
     t: np.ndarray
@@ -60,6 +62,7 @@ class EKFResult(TypedDict):
     mag_used: np.ndarray
     acc_samples: np.ndarray
     mag_samples: np.ndarray
+    attitude_reset: np.ndarray
 
 
 def _allocate(t):
@@ -71,6 +74,7 @@ def _allocate(t):
         update=np.zeros(n, bool), acc_innovation=nan3, mag_innovation=nan3.copy(),
         acc_nis=np.full(n, np.nan), mag_nis=np.full(n, np.nan), acc_used=np.zeros(n, bool),
         mag_used=np.zeros(n, bool), acc_samples=np.zeros(n, int), mag_samples=np.zeros(n, int),
+        attitude_reset=np.zeros(n, bool),
     )
 
 
@@ -101,6 +105,7 @@ def _record_last(res, k, last):
     res["update"][k] = True
     res["acc_samples"][k] = last["acc_n"]
     res["mag_samples"][k] = last["mag_n"]
+    res["attitude_reset"][k] = last.get("attitude_reset", False)
     if last["acc_y"] is not None:
         res["acc_innovation"][k] = last["acc_y"]
         res["acc_nis"][k] = last["acc_nis"]
