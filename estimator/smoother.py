@@ -33,9 +33,10 @@ Model (frames: world = NED, body = sensor; quaternions body->NED, scalar first; 
   acceleration and magnetic disturbances; then (``robust_refit``) the knots whose residual fails the
   chi-square gate ``chi2_gate`` are dropped and the rest refitted by plain least squares, so that inliers keep
   their full weight.
-* **Field.**  ``m_ned`` given (absolute heading) or estimated (3 unknowns); when it is estimated or there is no
-  magnetometer, the heading of the whole trajectory is a gauge freedom, fixed by holding the first knot's
-  rotation about the vertical at the initial trajectory's heading.
+* **Field.**  ``m_ned`` given (absolute heading) or estimated; then the heading of the whole trajectory is a
+  gauge freedom, fixed by holding the field's east component at 0 (north = magnetic north, averaged over the
+  log, like VQF's and the EKF's default).  Without a magnetometer the first knot's rotation about the vertical
+  is held at the initial trajectory's heading.
 * **Calibration.**  ``D`` constant; ``b`` constant when ``NoiseConfig.bias_rw`` is 0, otherwise piecewise
   constant over segments of ``bias_segment`` s (default 10 s) with the random-walk prior
   ``b_{j+1} - b_j ~ N(0, bias_rw^2 dt)`` between them; the result's ``b`` is the last segment's (the bias at the
@@ -564,6 +565,9 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
         qbar = qt.normalize(qt.multiply(qt.multiply(q0_prior, qt.conjugate(qbar[0])), qbar))
     has_mag = log.has_mag
     field_fixed = field_ned is not None or not has_mag
+    # heading gauge: with an estimated field in the first window, north is magnetic north over the whole window
+    # (the field's east component held at 0); without a magnetometer, the first knot's heading is held
+    east_gauge = has_mag and field_ned is None and q0_prior is None
     m = np.zeros(3) if not has_mag else (np.asarray(field_ned, float) if field_ned is not None else None)
     if cfg.robust_loss not in ("cauchy", "huber", "none"):
         raise ValueError(f"unknown robust loss {cfg.robust_loss!r}; use 'cauchy', 'huber' or 'none'")
@@ -603,13 +607,15 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
             m_w, n_m = _window_mean(qt.rotate(qs, log.mag), knots, mag_ok)
             if m is None:
                 m = m_w[n_m > 0].mean(axis=0)
+                if east_gauge:
+                    m = np.array([np.hypot(m[0], m[1]), 0.0, m[2]])
             mag_dist = float(getattr(cfg, "mag_disturbance", 0.0))
             w_m = np.where(n_m > 0, 1.0 / np.sqrt(cfg.mag_noise**2 / np.maximum(n_m, 1) + mag_dist**2), 0.0)
             mbar = np.einsum("kji,kj->ki", Rbar, m_w)
         else:
             mbar, w_m = np.zeros((K, 3)), np.zeros(K)
         gauge_u = Rbar[0].T @ np.array([0.0, 0.0, 1.0])
-        gauge_w = 0.0 if (field_ned is not None and has_mag) or q0_prior is not None else 1e4
+        gauge_w = 0.0 if has_mag or q0_prior is not None else 1e4
         e0 = np.concatenate([np.zeros(3) if q0_prior is None else
                              -_chart_inv(qt.multiply(qt.conjugate(qbar[0]), q0_prior)),
                              Dv - theta_prior[:9], bp[0] - theta_prior[9:]])
@@ -630,6 +636,8 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
         ubx = np.full(nx, np.inf)
         if field_fixed:
             lbx[-3:] = ubx[-3:] = m
+        elif east_gauge:
+            lbx[im[1]] = ubx[im[1]] = 0.0
         t0 = time.perf_counter()
         sol = solver(x0=x0, p=p, lbx=lbx, ubx=ubx)
         stats["ipopt_time"] += time.perf_counter() - t0
@@ -677,6 +685,8 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
     keep[cal_idx] = False
     if field_fixed:
         keep[im] = False
+    elif east_gauge:
+        keep[im[1]] = False
     nuis = np.flatnonzero(keep)
     Haa = H[nuis][:, nuis].tocsc()
     Hab = H[nuis][:, cal_idx].toarray()
