@@ -15,7 +15,11 @@ def write_bytes(path, data: bytes):
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".gyrocal-", suffix=".tmp", dir=folder)
+    # mkstemp creates 0600; an output file should get the permissions a plain open() would give it
+    umask = os.umask(0)
+    os.umask(umask)
     try:
+        os.chmod(tmp, 0o666 & ~umask)
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
