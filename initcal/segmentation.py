@@ -51,8 +51,9 @@ class SegmentationConfig:
 class RotationSpan:
     """One rotation: samples ``start..stop`` (inclusive) and the rest windows around it.
 
-    ``rest_before`` / ``rest_after`` are (start, stop) inclusive sample ranges or None.  ``axis`` (body, unit)
-    and ``angle_deg`` come from the provisional calibration; ``ref_change_deg`` maps a reference name
+    ``rest_before`` / ``rest_after`` are (start, stop) inclusive sample ranges or None.  ``axis`` (body, unit),
+    ``angle_deg`` (signed total about the axis) and ``net_angle_deg`` (angle of the net rotation from start to
+    stop, 0-180) come from the provisional calibration; ``ref_change_deg`` maps a reference name
     (``"gravity"``, ``"magnetic"``) to the angle its direction moved, degrees.
     """
 
@@ -64,9 +65,14 @@ class RotationSpan:
     angle_deg: float = float("nan")
     ref_change_deg: dict[str, float] = field(default_factory=dict)
     label: str = ""
+    net_angle_deg: float = float("nan")
 
     def is_full_turn(self, cfg: SegmentationConfig):
-        return bool(abs(self.angle_deg) > cfg.full_turn_deg)
+        """More than ``full_turn_deg`` turned in total and back near the start attitude (net rotation below
+        ``360 - full_turn_deg``): a hand-held rotation that wanders through 340 deg of path but ends 120 deg
+        away from where it started is not a full turn."""
+        near_start = not (self.net_angle_deg >= 360.0 - cfg.full_turn_deg)  # NaN (not described): by angle only
+        return bool(abs(self.angle_deg) > cfg.full_turn_deg and near_start)
 
     def useless_for(self, reference, cfg: SegmentationConfig):
         change = self.ref_change_deg.get(reference)
@@ -215,6 +221,7 @@ def describe(log: ImuLog, seg: Segmentation, calibration=None, nominal_scale=1.0
         # the net rotation angle loses full turns; add the integrated angle for the turn count
         total = float(np.sum(np.linalg.norm(w, axis=1) * dt[sl]))
         ang = np.linalg.norm(rv)
+        r.net_angle_deg = float(np.rad2deg(ang))
         r.axis = rv / ang if ang > 1e-9 else (w.sum(axis=0) / max(np.linalg.norm(w.sum(axis=0)), 1e-12))
         # signed total angle about the mean axis: a 360 deg turn shows as ~360, not ~0
         proj = float(np.sum((w * dt[sl, None]) @ r.axis))

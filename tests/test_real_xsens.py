@@ -93,3 +93,14 @@ def test_measured_reference_is_biased_on_hand_held_data(raw_log, acc_cal, solved
     print(f"\nmeasured reference: scale vs datasheet {(100 * (np.diag(plain.matrix) / GYRO_DATASHEET - 1)).round(3)} %,"
           f" median prediction error {err_plain:.3f} deg; propagated: {err:.3f} deg")
     assert err < 0.5 * err_plain
+
+
+def test_long_hand_held_paths_are_not_full_turns(solved):
+    """Three rotations of the fixture wander through more than 320 deg of path but end 87-180 deg away from
+    their start attitude: they are useful rotations, not full turns."""
+    log, seg, cal = solved
+    long = [r for r in seg.rotations if abs(r.angle_deg) > seg.config.full_turn_deg]
+    assert len(long) == 3
+    assert all(r.net_angle_deg > 80 for r in long)
+    assert not any(r.is_full_turn(seg.config) for r in seg.rotations)
+    assert "FULL TURN" not in seg.report(log.t)
