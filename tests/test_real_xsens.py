@@ -104,3 +104,18 @@ def test_long_hand_held_paths_are_not_full_turns(solved):
     assert all(r.net_angle_deg > 80 for r in long)
     assert not any(r.is_full_turn(seg.config) for r in seg.rotations)
     assert "FULL TURN" not in seg.report(log.t)
+
+
+def test_gyro_with_datasheet_accelerometer(raw_log):
+    """The same gyro result when the accelerometer is corrected with its datasheet values instead."""
+    acc = accelcal.AccelCalibration(np.eye(3), 1 / ACC_DATASHEET, [33123.0, 33276.0, 32360.0])
+    log = acc.apply(raw_log)
+    cfg = crossproduct.CrossProductConfig(nominal_scale=NOMINAL, motion_reference="propagated")
+    seg = segment(log, cfg.segmentation, nominal_scale=NOMINAL)
+    cal = crossproduct.calibrate(log, cfg, segmentation=seg)
+    rel = np.diag(cal.matrix) / GYRO_DATASHEET - 1
+    err = prediction_errors(log, seg, cal)
+    print(f"\ndatasheet accelerometer: gyro scale vs datasheet {(100 * rel).round(3)} %, median prediction error "
+          f"{np.median(err):.3f} deg")
+    assert np.all(np.abs(rel) < 0.01)
+    assert np.median(err) < 1.0
