@@ -591,6 +591,14 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
         D = Dv.reshape(3, 3)
         dq, jac, sub = preintegrate(t, log.gyro, D, bp[seg], knots, step)
         qs = _spread(qbar, dq, sub, knots, t, step)
+        if east_gauge and outer == 0:
+            # turn the initial trajectory to the gauge (mean field pointing north) before the first solve:
+            # the robust loss could not pull a whole trajectory round by tens of degrees
+            m_w0, n_m0 = _window_mean(qt.rotate(qs, log.mag), knots, mag_ok)
+            mm = m_w0[n_m0 > 0].mean(axis=0) if np.any(n_m0 > 0) else np.array([1.0, 0.0, 0.0])
+            qz = qt.from_rotvec(np.array([0.0, 0.0, -np.arctan2(mm[1], mm[0])]))
+            qbar = qt.normalize(qt.multiply(qz, qbar))
+            qs = qt.normalize(qt.multiply(qz, qs))
         # sign continuity of consecutive nominal knots with the prediction
         A = qt.multiply(qt.conjugate(qbar[:-1]), qbar[1:])
         A = np.where((np.sum(A * dq, axis=1) < 0)[:, None], -A, A)
@@ -643,7 +651,7 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
         stats["ipopt_time"] += time.perf_counter() - t0
         st = solver.stats()
         stats["iterations"] += int(st.get("iter_count", 0))
-        for key_t in ("t_proc_nlp_f", "t_proc_nlp_grad_f", "t_proc_nlp_hess_l", "t_proc_total"):
+        for key_t in ("t_proc_nlp_f", "t_proc_nlp_grad_f", "t_proc_nlp_hess_l"):
             stats.setdefault(key_t, 0.0)
             stats[key_t] += float(st.get(key_t, 0.0))
         stats["status"] = st.get("return_status")
