@@ -470,8 +470,10 @@ class KalibrCalibration(ToolCalibration):
     @classmethod
     def from_yaml(cls, text, imu="imu0"):
         """Read ``gyroscopes: {M, A, C_gyro_i}`` of a Kalibr imu.yaml (top level or under ``imu``)."""
-        import yaml
-
+        try:
+            import yaml
+        except ImportError:
+            raise ValueError("reading a Kalibr imu.yaml needs PyYAML (pip install pyyaml)") from None
         d = yaml.safe_load(text) or {}
         if imu in d:
             d = d[imu]

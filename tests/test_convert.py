@@ -172,12 +172,19 @@ def test_text_formats_round_trip(cal):
     q = cv.ImucalCalibration.from_json(p.to_json())
     assert _rel(q.vector(), p.vector()) < 1e-12 and q.unit == cal.unit
     if cal.unit != "counts":
-        p = cv.to_kalibr(cal)
-        q = cv.KalibrCalibration.from_yaml("imu0:\n" + p.to_yaml())
-        assert _rel(q.M, p.M) < 1e-15 and _rel(q.C_gyro_i, p.C_gyro_i) < 1e-15
         px = cv.to_px4(cal)
         assert _rel(cv.Px4Calibration.from_params(px.params()).vector(), px.vector()) < 1e-15
         assert px.to_text(scales=False).count("param set") == 3
+
+
+@settings(max_examples=20, deadline=None)
+@given(calibrations(units=("rad/s", "deg/s")))
+def test_kalibr_yaml_round_trip(cal):
+    pytest.importorskip("yaml")
+    p = cv.to_kalibr(cal)
+    q = cv.KalibrCalibration.from_yaml("imu0:\n" + p.to_yaml())
+    assert _rel(q.M, p.M) < 1e-15 and _rel(q.C_gyro_i, p.C_gyro_i) < 1e-15
+    assert np.all(q.A == 0)
 
 
 def test_from_imucal_folds_or_drops_g_sensitivity():
