@@ -91,3 +91,51 @@ def calibration_errors(trial):
         "b_final": float(np.linalg.norm(trial.final.bias - b_true)),
         "z_final": (trial.error[3:] / trial.final.std),
     }
+
+
+def yaw_drift(cal, log):
+    """Rotation about the world vertical (deg) accumulated by integrating ``cal.correct(log.gyro)``."""
+    w = cal.correct(log.gyro)
+    q = qt.integrate(log.truth["quat"][0], w[1:], np.diff(log.t))
+    e = qt.to_rotvec(qt.multiply(q[-1], qt.conjugate(q[0])))
+    return float(np.rad2deg(e[2]))
+
+
+def hexrotor_trial(seed, flight_minutes=10.0, bias_rw=2e-5):
+    """One seed of the paper's hex-rotor test in simulation (``bench/hexrotor.py`` describes it): returns
+    ``{name: (yaw drift deg, errors vs truth)}`` for the raw, Fong, cross-product and EKF-refined calibrations."""
+    import sim
+    from estimator import GyroCalEKF, NoiseConfig
+    from initcal import GyroCalibration, crossproduct, fong
+    from initcal.units import G
+    from sim.flight import FlightConfig, flight_trajectory
+    from sim.trajectory import Trajectory
+
+    rng = np.random.default_rng(seed)
+    D = np.eye(3) + 0.02 * rng.standard_normal((3, 3))
+    b = 0.0075 * rng.standard_normal(3)
+    noise_std = 5e-3
+
+    def simulate(traj, bias, mag=True):
+        truth = GyroCalibration(D, bias)
+        return sim.simulate_imu(traj, sim.GyroModel(truth, noise_std=noise_std, bias_rw=bias_rw),
+                                sim.AccelModel(noise_std=5e-3 * G), sim.MagModel(noise_std=0.5) if mag else None,
+                                rng=rng)
+
+    session = simulate(sim.paper_protocol(n_rotations=24, angle_deg=90.0), b, mag=False)
+    cp = crossproduct.calibrate(session)
+    fg = fong.calibrate(session)
+    bias = session.truth["gyro_bias"][-1]
+    flight = simulate(flight_trajectory(FlightConfig(duration=60.0 * flight_minutes), rng=rng), bias)
+    noise = NoiseConfig(gyro_noise=noise_std / 10.0, bias_rw=max(bias_rw, 1e-7), acc_noise=5e-3 * G)
+    ekf = GyroCalEKF(cp, noise, rate=100.0, mag_ref=sim.FIELD_NED)
+    ekf.run(flight)
+    refined = ekf.calibration
+    bias = flight.truth["gyro_bias"][-1]
+    n = 6001
+    q0 = qt.from_rotvec(np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)]))  # standing level on the ground
+    still = simulate(Trajectory(np.arange(n) / 100.0, np.repeat(q0[None], n, 0), np.zeros((n, 3)), np.zeros((n, 3))),
+                     bias, mag=False)
+    cals = {"raw": GyroCalibration.identity(), "Fong": fg, "cross-product": cp, "EKF-refined": refined}
+    truth_end = GyroCalibration(D, bias)
+    return {k: (yaw_drift(c, still), c.errors(truth_end)) for k, c in cals.items()}
