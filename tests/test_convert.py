@@ -216,3 +216,18 @@ def test_fusion_c_snippet_is_valid_c_literals():
     text = cv.to_fusion(GyroCalibration(np.eye(3) * RAD2DEG, np.zeros(3), unit="deg/s")).to_c()
     assert "const FusionMatrix gyroscopeMisalignment = {\n    1.0f, 0.0f, 0.0f," in text
     assert "const FusionVector gyroscopeSensitivity = {1.0f, 1.0f, 1.0f};" in text
+
+
+def test_px4_parameters_of_a_real_ulog():
+    """The CAL_GYRO0_* parameters of a real PX4 log (pyulog's test file, fixture in tests/data/px4_ulog)."""
+    pyulog = pytest.importorskip("pyulog")
+    from pathlib import Path
+
+    ulog = pyulog.ULog(str(Path(__file__).parent / "data" / "px4_ulog" / "sample_appended_multiple.ulg"))
+    p = cv.Px4Calibration.from_params(ulog.initial_parameters)
+    cal = cv.from_px4(p)
+    np.testing.assert_allclose(cal.bias, [-0.004239972215145826, -0.00411255145445466, -0.010439026169478893])
+    np.testing.assert_array_equal(cal.matrix, np.eye(3))
+    assert cv.to_px4(cal).params() == pytest.approx({k: ulog.initial_parameters[k] for k in p.names})
+    with pytest.raises(ValueError, match="PX4 parameters: CAL_GYRO5_XOFF is missing"):
+        cv.Px4Calibration.from_params(ulog.initial_parameters, instance=5)
