@@ -251,3 +251,37 @@ def test_relinearisation_that_does_not_settle_raises():
     log, _ = _flight(9, duration=20.0)
     with pytest.raises(SmootherNotConverged, match="relinearisation did not settle in 1 iterations"):
         smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, max_outer=1, attitude_init="complementary")
+
+
+def test_real_broad_cut_against_optical_truth():
+    """8 s of BROAD trial 02 (tests/data/broad, CC-BY-4.0, see ATTRIBUTION.md): 4 s rest, 4 s slow rotation.
+    The benchmark's metric: q_err = q_est ⊗ q_truth^-1 in ENU, RMSE over the movement samples; the constant
+    heading offset between magnetic north and the optical frame removed."""
+    import os
+
+    import h5py
+
+    path = os.path.join(os.path.dirname(__file__), "data", "broad", "02_undisturbed_slow_rotation_B_cut.hdf5")
+    with h5py.File(path, "r") as h:
+        rate = float(h.attrs["sampling_rate"])
+        gyr, acc, mag = (np.asarray(h[k][:], float) for k in ("imu_gyr", "imu_acc", "imu_mag"))
+        truth, movement = h["opt_quat"][:], h["movement"][:].astype(bool)
+    rest = slice(0, int(3 * rate))
+    noise = NoiseConfig(gyro_noise=float(np.mean(gyr[rest].std(axis=0))) / np.sqrt(rate),
+                        acc_noise=float(np.mean(acc[rest].std(axis=0))),
+                        mag_noise=float(np.mean(mag[rest].std(axis=0))), acc_motion=0.1)
+    from initcal.imulog import ImuLog
+
+    log = ImuLog(np.arange(len(gyr)) / rate, gyr, acc, mag)
+    start = GyroCalibration(np.eye(3), np.zeros(3), np.diag([1e-4] * 12))
+    res = smooth(log, start, noise)
+    # body->NED to body->ENU, then BROAD's error quaternion in the Earth frame
+    q_enu_ned = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5), 0.0])
+    e = qt.multiply(qt.multiply(q_enu_ned, res.quat)[movement], qt.conjugate(truth[movement]))
+    psi = 2 * np.arctan2(e[:, 3], e[:, 0])
+    off = np.arctan2(np.mean(np.sin(psi)), np.mean(np.cos(psi)))
+    e = qt.multiply(np.array([np.cos(off / 2), 0.0, 0.0, -np.sin(off / 2)]), e)
+    total = np.degrees(np.sqrt(np.mean((2 * np.arccos(np.clip(np.abs(e[:, 0]), 0, 1))) ** 2)))
+    incl = np.degrees(np.sqrt(np.mean((2 * np.arccos(np.clip(np.sqrt(e[:, 0] ** 2 + e[:, 3] ** 2), 0, 1))) ** 2)))
+    assert total < 1.3, total  # measured 1.08 deg (EKF 1.39, offline VQF 0.43 on the same cut)
+    assert incl < 1.0, incl  # measured 0.84 deg
