@@ -11,16 +11,27 @@ Longer logs: ``smooth`` cuts them into windows of ``max_window`` seconds (defaul
 window's prior being the previous window's marginal of (attitude at its last knot, D, b); memory stays that of
 one window and time grows linearly.  ``--long 20`` adds a 20-minute run with the default 600 s windows.
 
+``--vs-ekf N`` instead compares the smoother with the EKF (:class:`estimator.GyroCalEKF`, the smoother's own
+initialisation) on N simulated flights of ``--flight-minutes`` (default 2) with the simulator's defaults (bias
+random walk 1e-5 rad/s/sqrt(s), acceleration bursts, magnetometer): errors of D and of the final b against
+truth, attitude RMSE, NEES of both, and whether the EKF's final (D, b) lies within 3 sigma of the smoother's.
+
 Usage: ``python bench/smoother_scale.py [--minutes 1 2 5 10] [--long 20] [--knot 0.1]``
+       ``python bench/smoother_scale.py --vs-ekf 10 [--flight-minutes 2]``
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 
 import numpy as np
+
+# bench/initcal.py would shadow the initcal package for a script run from this folder
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
 
 CHILD = r"""
 import json, resource, sys, time
@@ -58,12 +69,59 @@ def run(minutes, knot):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def vs_ekf(n, minutes, knot):
+    from estimator.config import NoiseConfig
+    from estimator.smoother import ekf_initial, smooth
+    from initcal import quaternion as qt
+    from initcal.model import GyroCalibration
+    from sim.flight import random_calibration, simulate_flight
+    from sim.sensors import FIELD_NED
+
+    prior = GyroCalibration.identity(matrix_std=0.02, bias_std=0.02)
+    rms = lambda q, t: float(np.degrees(np.sqrt(np.mean(qt.angle_between(q, t) ** 2))))  # noqa: E731
+    rows = []
+    print(f"smoother vs EKF, {n} flights of {minutes:g} min (sim defaults), prior 0.02 on D and b")
+    print("| seed | e_D smoother | e_D EKF | e_b smoother | e_b EKF | att RMSE smoother deg | att RMSE EKF deg "
+          "| NEES smoother | NEES EKF | EKF max abs z vs smoother |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for seed in range(n):
+        rng = np.random.default_rng(1000 + seed)
+        truth0 = random_calibration(rng)
+        log = simulate_flight(duration=60.0 * minutes, truth=truth0, rng=rng)
+        truth = GyroCalibration(truth0.matrix, log.truth["gyro_bias"][-1])
+        q_e, cal_e = ekf_initial(log, prior, NoiseConfig(), FIELD_NED)
+        res = smooth(log, prior, NoiseConfig(), attitude_init=q_e, linearize_about=cal_e, mag_field_ned=FIELD_NED,
+                     knot_interval=knot)
+        cal_s = res.calibration
+        es, ek = cal_s.vector - truth.vector, cal_e.vector - truth.vector
+        r = [cal_s.errors(truth)["e_D"], cal_e.errors(truth)["e_D"], cal_s.errors(truth)["e_b"],
+             cal_e.errors(truth)["e_b"], rms(res.quat, log.truth["quat"]), rms(q_e, log.truth["quat"]),
+             float(es @ np.linalg.solve(cal_s.covariance, es)), float(ek @ np.linalg.solve(cal_e.covariance, ek)),
+             float(np.max(np.abs((cal_e.vector - cal_s.vector) / cal_s.std)))]
+        rows.append(r)
+        print(f"| {seed} | " + " | ".join(f"{v:.3g}" for v in r) + " |", flush=True)
+    a = np.array(rows)
+    m = a.mean(axis=0)
+    se = a.std(axis=0, ddof=1) / np.sqrt(len(a)) if len(a) > 1 else np.zeros(a.shape[1])
+    print("| mean | " + " | ".join(f"{v:.3g}" for v in m) + " |")
+    d_D, d_b = a[:, 0] - a[:, 1], a[:, 2] - a[:, 3]
+    print(f"paired mean difference smoother - EKF: e_D {d_D.mean():+.2e} (+- {d_D.std(ddof=1) / np.sqrt(len(a)):.1e}), "
+          f"e_b {d_b.mean():+.2e} (+- {d_b.std(ddof=1) / np.sqrt(len(a)):.1e}); attitude RMSE ratio "
+          f"{np.mean(a[:, 4] / a[:, 5]):.2f}; EKF within 3 sigma of the smoother on {int(np.sum(a[:, 8] < 3))}/{len(a)}; "
+          f"mean NEES (12 dof) smoother {m[6]:.1f} +- {se[6]:.1f}, EKF {m[7]:.1f} +- {se[7]:.1f}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, nargs="+", default=[1, 2, 5, 10])
     ap.add_argument("--long", type=float, default=None, help="also run this many minutes (windows of 600 s)")
     ap.add_argument("--knot", type=float, default=0.1, help="knot interval, s")
+    ap.add_argument("--vs-ekf", type=int, default=0, metavar="N", help="compare with the EKF on N flights instead")
+    ap.add_argument("--flight-minutes", type=float, default=2.0, help="length of the --vs-ekf flights, min")
     args = ap.parse_args(argv)
+    if args.vs_ekf:
+        vs_ekf(args.vs_ekf, args.flight_minutes, args.knot)
+        return
     sizes = list(args.minutes) + ([args.long] if args.long else [])
     rows = []
     print(f"| minutes | samples | knots | windows | wall s | CPU s | IPOPT it. | relin. | peak RSS MB | e_D | e_b "
