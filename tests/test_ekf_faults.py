@@ -1,0 +1,258 @@
+"""Faults during a run: the EKF (:class:`estimator.GyroCalEKF`) gates them, says so in its flags, and
+recovers -- one test per fault, each with the attitude error bound it keeps (degrees, against the
+simulation's truth or BROAD's optical truth).
+
+Simulated faults are injected into one 90 s manoeuvring flight (100 Hz, 9-axis, no linear-acceleration
+bursts of its own) between t = 30 s and 40 s; "after" means t >= 55 s (15 s after the fault ended).  The
+flags used: ``acc_samples``/``mag_samples`` (samples of an update interval that passed the norm gate),
+``acc_used``/``mag_used`` (the interval's update passed the chi-square gate) and ``attitude_reset`` (the
+filter declared its attitude lost after ``EKFOptions.recover_after`` s of rejected accelerometer updates and
+re-anchored it, see :meth:`GyroCalEKF._lost_attitude`).
+"""
+from __future__ import annotations
+
+import copy
+import os
+
+import numpy as np
+import pytest
+
+import sim
+from estimator import GyroCalEKF, NoiseConfig
+from initcal import GyroCalibration, ImuLog
+from initcal import quaternion as qt
+from sim.flight import FlightConfig, simulate_flight
+
+A, B = 30.0, 40.0  # fault window, s
+RATE = 100.0
+DATA = os.path.join(os.path.dirname(__file__), "data", "broad")
+
+
+@pytest.fixture(scope="module")
+def flight():
+    return simulate_flight(FlightConfig(duration=90.0, lin_acc=0.0), rng=11)
+
+
+def _run(log, **options):
+    truth = log.meta["true_calibration"]
+    start = GyroCalibration(truth.matrix, truth.bias, np.diag([1e-5] * 12))
+    ekf = GyroCalEKF(start, NoiseConfig(), rate=RATE, mag_ref=sim.FIELD_NED, **options)
+    res = ekf.run(log)
+    err = np.degrees(qt.angle_between(res["quat"], log.truth["quat"]))
+    e = qt.multiply(res["quat"], qt.conjugate(log.truth["quat"]))
+    incl = np.degrees(2 * np.arccos(np.clip(np.sqrt(e[:, 0] ** 2 + e[:, 3] ** 2), 0, 1)))
+    return res, err, incl, ekf
+
+
+def _windows(log):
+    t = log.t
+    return (t >= 10) & (t < A), (t >= A) & (t < B), t >= B + 15
+
+
+def _frac(res, key, mask):
+    u = res["update"] & mask
+    return float(res[key][u].mean())
+
+
+def _check_common(log, res, err, before_bound=0.5, after_bound=0.5):
+    """Before the fault and 15 s after it the filter is as good as without it; every quaternion is unit."""
+    before, _, after = _windows(log)
+    assert err[before].max() < before_bound
+    assert err[after].max() < after_bound, f"did not recover: {err[after].max():.2f} deg"
+    np.testing.assert_allclose(np.linalg.norm(res["quat"], axis=1), 1.0, atol=1e-12)
+
+
+def test_baseline_flight_needs_no_gating(flight):
+    """The control: without faults every update passes and the error stays below 0.3 deg."""
+    res, err, _, ekf = _run(flight)
+    before, during, after = _windows(flight)
+    assert err[before | during | after].max() < 0.3
+    assert _frac(res, "acc_used", during) > 0.98 and _frac(res, "mag_used", during) > 0.98
+    assert ekf.n_updates["attitude_resets"] == 0 and not res["attitude_reset"].any()
+
+
+def test_accelerometer_and_magnetometer_spikes_are_gated(flight):
+    """Single-sample shocks (30 m/s^2, 200 uT, one sample in 37): the norm gates drop exactly those samples;
+    the error never exceeds 0.3 deg."""
+    log = copy.deepcopy(flight)
+    rng = np.random.default_rng(3)
+    idx = np.arange(int(A * RATE), int(B * RATE), 37)
+    log.acc[idx] += 30 * rng.standard_normal((len(idx), 3))
+    log.mag[idx] += 200 * rng.standard_normal((len(idx), 3))
+    res, err, _, ekf = _run(log)
+    _, during, _ = _windows(log)
+    ue = ekf.update_every
+    # the intervals holding a spike have one sample fewer than the others
+    assert np.mean(res["acc_samples"][res["update"] & during] < ue) > 0.1
+    assert np.mean(res["mag_samples"][res["update"] & during] < ue) > 0.1
+    assert err[log.t >= 10].max() < 0.3
+    _check_common(log, res, err)
+
+
+def test_gyro_spikes_reset_and_recover(flight):
+    """Gyro spikes (5 rad/s per axis, one sample in 37 for 10 s) corrupt the integrated attitude, which the
+    gates cannot see: the chi-square gate then rejects the accelerometer and magnetometer, the filter
+    declares its attitude lost (``attitude_reset``) and re-anchors it.  Bound during the fault: 40 deg
+    (measured 27); 15 s after it, 0.5 deg."""
+    log = copy.deepcopy(flight)
+    rng = np.random.default_rng(3)
+    idx = np.arange(int(A * RATE), int(B * RATE), 37)
+    log.gyro[idx] += 5 * rng.standard_normal((len(idx), 3))
+    res, err, _, ekf = _run(log)
+    _, during, _ = _windows(log)
+    assert _frac(res, "acc_used", during) < 0.2 and _frac(res, "mag_used", during) < 0.2
+    assert ekf.n_updates["attitude_resets"] >= 1 and res["attitude_reset"][log.t >= A].any()
+    assert err[during].max() < 40.0
+    _check_common(log, res, err)
+
+
+def test_gyro_spikes_without_recovery_stay_lost(flight):
+    """Why the recovery exists: with it disabled the same spikes leave the filter lost for good."""
+    log = copy.deepcopy(flight)
+    rng = np.random.default_rng(3)
+    idx = np.arange(int(A * RATE), int(B * RATE), 37)
+    log.gyro[idx] += 5 * rng.standard_normal((len(idx), 3))
+    res, err, _, _ = _run(log, recover_after=0.0)
+    _, _, after = _windows(log)
+    assert err[after].min() > 5.0
+    assert _frac(res, "acc_used", after) < 0.05
+
+
+@pytest.mark.parametrize("mag_mode", ["field", "off"])
+def test_stuck_gyro_axis_resets_and_recovers(flight, mag_mode):
+    """The y gyro axis stuck at its last value for 10 s: the attitude is lost while it lasts (bound 100 deg,
+    measured 78 with the magnetometer), flagged, and re-anchored after it (inclination 0.5 deg; with the
+    magnetometer also the heading)."""
+    log = copy.deepcopy(flight)
+    k0, k1 = int(A * RATE), int(B * RATE)
+    log.gyro[k0:k1, 1] = log.gyro[k0, 1]
+    res, err, incl, ekf = _run(log, mag_mode=mag_mode)
+    _, during, after = _windows(log)
+    assert ekf.n_updates["attitude_resets"] >= 1
+    assert _frac(res, "acc_used", during) < 0.2
+    assert incl[after].max() < 0.5
+    if mag_mode == "field":
+        assert err[during].max() < 100.0
+        _check_common(log, res, err)
+    else:  # no heading reference: the initial heading (TRIAD without a magnetometer) is arbitrary
+        assert _frac(res, "acc_used", after) > 0.95
+
+
+def test_dropped_samples(flight):
+    """A 0.5 s hole, then every third sample missing for 9.5 s: the real dt is used, the hole's unknown rate
+    costs a few degrees (bound 8, measured 5.5), the gate rejects the updates that disagree, and the filter
+    recovers."""
+    keep = np.ones(len(flight), bool)
+    k0 = int(A * RATE)
+    keep[k0 : k0 + 50] = False
+    keep[k0 + 300 : int(B * RATE) : 3] = False
+    log = ImuLog(flight.t[keep], flight.gyro[keep], flight.acc[keep], flight.mag[keep], dict(flight.units),
+                 {k: v[keep] for k, v in flight.truth.items()}, dict(flight.meta))
+    res, err, _, _ = _run(log)
+    _, during, _ = _windows(log)
+    assert err[during].max() < 8.0
+    assert _frac(res, "acc_used", during) < 0.5  # the gate saw it
+    _check_common(log, res, err)
+
+
+@pytest.mark.parametrize("kind", ["world", "body"])
+def test_magnetic_disturbance_is_gated(flight, kind):
+    """A field disturbance for 10 s, fixed in the world (a nearby steel structure: +30/-20/+10 uT in NED; the
+    norm gate drops it) or fixed to the body (a magnet: 6/-4/3 uT, within the norm gate; the chi-square gate
+    drops it).  The attitude error stays below 0.3 deg and the magnetometer is used again afterwards."""
+    log = copy.deepcopy(flight)
+    k0, k1 = int(A * RATE), int(B * RATE)
+    if kind == "world":
+        log.mag[k0:k1] += qt.rotate_inverse(log.truth["quat"][k0:k1], np.broadcast_to([30.0, -20.0, 10.0], (k1 - k0, 3)))
+    else:
+        log.mag[k0:k1] += np.array([6.0, -4.0, 3.0])
+    res, err, _, ekf = _run(log)
+    _, during, after = _windows(log)
+    assert _frac(res, "mag_used", during) < 0.05
+    if kind == "world":
+        assert np.mean(res["mag_samples"][res["update"] & during]) < 0.5
+    else:
+        assert np.mean(res["mag_samples"][res["update"] & during]) > 4.0
+    assert _frac(res, "acc_used", during) > 0.95
+    assert _frac(res, "mag_used", after) > 0.95
+    assert ekf.n_updates["attitude_resets"] == 0
+    assert err[log.t >= 10].max() < 0.3
+
+
+def test_hard_linear_acceleration_is_gated(flight):
+    """8 m/s^2 horizontal shaking at 0.4 Hz for 10 s: the norm gate drops most samples and the chi-square
+    gate the rest; the gyro carries the attitude (bound 0.3 deg) and no reset is triggered."""
+    log = copy.deepcopy(flight)
+    t = log.t
+    sel = (t >= A) & (t < B)
+    la = np.zeros((len(t), 3))
+    la[sel] = 8.0 * np.sin(2 * np.pi * 4 * (t[sel] - A) / (B - A))[:, None] * np.array([0.6, 0.8, 0.0])
+    log.acc = log.acc + qt.rotate_inverse(log.truth["quat"], la)
+    res, err, _, ekf = _run(log)
+    _, during, _ = _windows(log)
+    assert _frac(res, "acc_used", during) < 0.05
+    assert np.mean(res["acc_samples"][res["update"] & during]) < 2.0
+    assert ekf.n_updates["attitude_resets"] == 0
+    assert err[t >= 10].max() < 0.3
+    _check_common(log, res, err)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# real data: BROAD trial 32 (magnet attached 1 cm next to the IMU), a 24 s cut in tests/data/broad
+# ----------------------------------------------------------------------------------------------------------
+
+def _broad_errors(log, res):
+    """Inclination and heading error (deg) against the optical truth, after removing the constant
+    earth-frame offset between the two references (taken at rest, t = 3 s)."""
+    tq = log.truth["quat"]
+    ok = np.all(np.isfinite(tq), axis=1)
+    e = qt.multiply(res["quat"], qt.conjugate(np.where(ok[:, None], tq, [1.0, 0, 0, 0])))
+    e = qt.multiply(e, qt.conjugate(e[int(3 * log.rate)]))
+    w, z = np.abs(e[:, 0]), e[:, 3]
+    head = np.degrees(2 * np.arctan(np.abs(z / w)))
+    incl = np.degrees(2 * np.arccos(np.clip(np.sqrt(e[:, 0] ** 2 + z**2), 0, 1)))
+    sel = ok & log.truth["movement"]
+    return incl[sel], head[sel]
+
+
+@pytest.fixture(scope="module")
+def magnet():
+    from initcal.readers.broad import read_broad
+
+    return read_broad(os.path.join(DATA, "32_disturbed_attached_magnet_1cm_cut.hdf5"))
+
+
+def _broad_run(log, mag_mode):
+    rate = log.rate
+    rest = slice(0, int(4 * rate))
+    noise = NoiseConfig(gyro_noise=float(np.mean(log.gyro[rest].std(axis=0))) / np.sqrt(rate),
+                        acc_noise=float(np.mean(log.acc[rest].std(axis=0))),
+                        mag_noise=float(np.mean(log.mag[rest].std(axis=0))), acc_motion=0.1)
+    start = GyroCalibration(np.eye(3), np.zeros(3), np.diag([1e-4] * 12))
+    ekf = GyroCalEKF(start, noise, rate=rate, update_rate=20.0, mag_mode=mag_mode)
+    return ekf.run(log), ekf
+
+
+def test_broad_magnet_trial_field_mode_gates_the_disturbed_magnetometer(magnet):
+    """BROAD trial 32: during the motion the magnet's field fails the gates (mag_used < 5 % of the updates)
+    and the heading stays as good as with no magnetometer at all (RMS 4.4 vs 7.0 deg measured; bound:
+    not worse by more than 1 deg, and below 8 deg); inclination RMS below 10 deg (measured 7.6)."""
+    res_f, _ = _broad_run(magnet, "field")
+    res_o, _ = _broad_run(magnet, "off")
+    mv = res_f["update"] & magnet.truth["movement"]
+    assert res_f["mag_used"][mv].mean() < 0.05
+    assert res_f["mag_used"][res_f["update"] & ~magnet.truth["movement"]].mean() > 0.2  # used at rest
+    incl_f, head_f = _broad_errors(magnet, res_f)
+    _, head_o = _broad_errors(magnet, res_o)
+    rms = lambda a: float(np.sqrt(np.mean(a**2)))  # noqa: E731
+    assert rms(head_f) < rms(head_o) + 1.0 and rms(head_f) < 8.0
+    assert rms(incl_f) < 10.0
+    assert np.all(np.isfinite(res_f["quat"]))
+
+
+@pytest.mark.xfail(strict=True, reason="known limitation: in heading mode the 1-D gate lets the magnet's field "
+                   "through (mag_used 16 %, heading RMS 38 deg measured); use mag_mode='field' near magnets")
+def test_broad_magnet_trial_heading_mode(magnet):
+    res, _ = _broad_run(magnet, "heading")
+    _, head = _broad_errors(magnet, res)
+    assert float(np.sqrt(np.mean(head**2))) < 8.0
