@@ -73,3 +73,21 @@ def test_demo_prints_the_table_and_writes_figures(tmp_path, capsys):
         f = tmp_path / "demo" / name
         assert f.exists() and f.stat().st_size > 1000
     assert (tmp_path / "demo" / "segmentation.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_calibrate_real_xsens_fixture_calibrates_the_accelerometer_first(tmp_path, capsys):
+    """imu_tk Xsens session (raw counts, t = 40-300 s): accelerometer fitted from the rest poses, then the
+    gyro; both against the datasheet (gyro 4778, 4758, 4766 counts per rad/s; acc 415, 413, 415 per m/s^2)."""
+    from pathlib import Path
+
+    fixture = Path(__file__).parent / "data" / "imu_tk_xsens" / "xsens_gyro.txt"
+    out = tmp_path / "CAL.json"
+    assert main(["calibrate", str(fixture), "--format", "imu_tk", "--nominal-scale", "4767", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "accelerometer: calibrated from" in text
+    data = json.loads(out.read_text())
+    gyro_scale = np.diag(np.array(data["gyro"]["matrix"]))
+    rel = gyro_scale / np.array([4778.0, 4758.0, 4766.0]) - 1
+    print("gyro scale vs datasheet (%):", np.round(100 * rel, 3))
+    assert np.all(np.abs(rel) < 0.01)
+    assert "accelerometer" in data

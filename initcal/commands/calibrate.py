@@ -18,6 +18,13 @@ def add_arguments(p):
                    help="rough gyro output per rad/s, for describing rotations (default 1, or 57.3 for deg/s)")
     p.add_argument("--max-matrix-std", type=float, default=0.02,
                    help="refuse when a matrix entry's 1-sigma exceeds this (relative, default 0.02)")
+    p.add_argument("--motion-reference", default="propagated", choices=["measured", "propagated"],
+                   help="reference vector inside each rotation: the accelerometer as measured (the paper), or "
+                        "the rest directions carried through the gyro, which keeps a hand's acceleration out "
+                        "(default; --paper implies measured)")
+    p.add_argument("--acc-cal", default="auto", metavar="auto|none|CAL.json",
+                   help="accelerometer calibration: fit it from the session's rest poses (auto, default), use "
+                        "the raw accelerometer (none), or take the \"accelerometer\" section of a CAL.json")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.add_argument("--plots", metavar="DIR", default=None,
                    help="also write figures to DIR: segmentation, gravity prediction before/after, attitude")
@@ -40,7 +47,13 @@ def run(args):
         from ..errors import InputError
 
         raise InputError(f"{args.log}: --method vector-aided needs magnetometer columns mx,my,mz")
-    base = crossproduct.CrossProductConfig.paper() if args.paper else crossproduct.CrossProductConfig()
+    acc_cal, acc_note = accelerometer_calibration(log, args.acc_cal)
+    if acc_cal is not None:
+        log = acc_cal.apply(log)
+    if not args.quiet:
+        print(acc_note)
+    base = crossproduct.CrossProductConfig.paper() if args.paper else crossproduct.CrossProductConfig(
+        motion_reference=args.motion_reference)
     cfg = base.with_(form=args.form, references=refs, nominal_scale=nominal,
                      limits=ObservabilityLimits(max_matrix_std=args.max_matrix_std))
     seg = segment(log, cfg.segmentation, nominal_scale=nominal)
@@ -48,7 +61,10 @@ def run(args):
         print(seg.report(log.t))
     solver = fong.calibrate if args.method == "fong" else crossproduct.calibrate
     cal = solver(log, cfg, seg)
-    write_text(args.out, cal.to_json(source={"log": os.path.abspath(args.log), "samples": len(log)}))
+    extra = {"source": {"log": os.path.abspath(args.log), "samples": len(log)}}
+    if acc_cal is not None:
+        extra["accelerometer"] = acc_cal.to_dict()
+    write_text(args.out, cal.to_json(**extra))
     if not args.quiet:
         print(summary(cal))
         print(f"wrote {args.out}")
@@ -59,6 +75,42 @@ def run(args):
         if not args.quiet:
             print(f"wrote {args.plots}/: " + ", ".join(os.path.basename(f) for f in figs))
     return 0
+
+
+def accelerometer_calibration(log, choice):
+    """(AccelCalibration or None, one-line note) for ``--acc-cal auto|none|FILE``.
+
+    ``auto`` fits the accelerometer from the rest poses (:func:`initcal.accelcal.calibrate`); when the poses do
+    not determine it, the raw accelerometer is used and the note says why (the gyro equations only need the
+    reference's direction, so an accelerometer scale error matters little, a bias more).
+    """
+    import json
+
+    from .. import accelcal
+    from ..errors import InputError, UnobservableError
+
+    if choice == "none":
+        return None, "accelerometer: used as read (--acc-cal none)"
+    if choice != "auto":
+        try:
+            with open(choice, encoding="utf-8") as fh:
+                section = json.load(fh)["accelerometer"]
+            return accelcal.AccelCalibration.from_dict(section), f"accelerometer: calibration from {choice}"
+        except OSError as exc:
+            raise InputError(f"--acc-cal {choice}: cannot read: {exc.strerror or exc}") from None
+        except (ValueError, KeyError, TypeError) as exc:
+            raise InputError(f'--acc-cal {choice}: no usable "accelerometer" section ({exc})') from None
+    try:
+        acc = accelcal.calibrate(log)
+    except InputError:
+        # no rest at all: the segmentation that follows refuses the log with the canonical message
+        return None, "accelerometer: not calibrated (no rest window)"
+    except UnobservableError as exc:
+        return None, f"accelerometer: not calibrated, used as read ({str(exc).splitlines()[0]})"
+    d = acc.diagnostics
+    return acc, (f"accelerometer: calibrated from {d['rest_windows']} rest poses, {d['model']}; "
+                 f"scale {', '.join(f'{k:.5g}' for k in acc.scale)}, bias {', '.join(f'{v:.4g}' for v in acc.bias)}"
+                 f" {acc.unit}; |g| at rest within {100 * d['norm_error_rel_max']:.3f} %")
 
 
 def summary(cal):
