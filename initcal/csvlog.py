@@ -15,6 +15,7 @@ import numpy as np
 
 from .errors import InputError
 from .imulog import ImuLog
+from .textfile import read_text
 from .units import DEG, G
 
 REQUIRED = ("t", "gx", "gy", "gz", "ax", "ay", "az")
@@ -37,15 +38,7 @@ def read_csv(path, columns=None, gyro_unit="rad/s", acc_unit="m/s^2", time_unit=
     for label, unit, table in (("gyro", gyro_unit, GYRO_UNITS), ("acc", acc_unit, ACC_UNITS), ("time", time_unit, TIME_UNITS)):
         if unit not in table:
             raise InputError(f"unknown {label} unit {unit!r}; use one of {', '.join(table)}")
-    try:
-        with open(path, "rb") as fh:
-            raw = fh.read()
-    except OSError as exc:
-        raise InputError(f"{name}: cannot read: {exc.strerror or exc}") from None
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise InputError(f"{name}: not a text CSV file (it is not UTF-8)") from None
+    name, text = read_text(path, what="a text CSV file (it is not UTF-8)")
     if not text.strip():
         raise InputError(f"{name}: the file is empty")
     if "\x00" in text:

@@ -18,6 +18,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..imulog import ImuLog
+from ..textfile import read_text
 
 
 def partner_path(path):
@@ -36,17 +37,7 @@ def partner_path(path):
 
 def read_triad(path):
     """One imu_tk file as ``(t, xyz)`` arrays; :class:`InputError` naming the line of the first bad row."""
-    name = os.fspath(path)
-    try:
-        with open(name, "rb") as fh:
-            data = fh.read()
-    except OSError as exc:
-        raise InputError(f"{name}: cannot read: {exc.strerror or exc}") from None
-    try:
-        text = data.decode("ascii")
-    except UnicodeDecodeError as exc:
-        line = data[: exc.start].count(b"\n") + 1
-        raise InputError(f"{name}: line {line}: not a text file of numbers (byte 0x{data[exc.start]:02x})") from None
+    name, text = read_text(path, "ascii", "a text file of numbers")
     rows = []
     for lineno, line in enumerate(text.splitlines(), 1):
         cells = line.split()

@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import csv
 import io
-import os
+
 
 import numpy as np
 
 from ..errors import InputError
 from ..imulog import ImuLog
+from ..textfile import read_text
 from ..units import DEG
 
 #: Sampling rates of imucal's two example files, Hz.
@@ -45,17 +46,7 @@ def read_imucal(path, rate=None):
 
     ``rate``: sampling rate in Hz (default 102.4 for the continuous layout, 204.8 for the annotated one).
     """
-    name = os.fspath(path)
-    try:
-        with open(name, "rb") as fh:
-            raw = fh.read()
-    except OSError as exc:
-        raise InputError(f"{name}: cannot read: {exc.strerror or exc}") from None
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        line = raw[: exc.start].count(b"\n") + 1
-        raise InputError(f"{name}: line {line}: not UTF-8 text") from None
+    name, text = read_text(path)
     try:
         rows = list(csv.reader(io.StringIO(text)))
     except csv.Error as exc:
