@@ -1,6 +1,7 @@
 """Regenerate the paper's Tables 1-2 and Figs. 2-5 by Monte Carlo (:mod:`sim.montecarlo`).
 
-    python -m sim.paper [--samples N] [--sweep-samples N] [--fong-samples N] [--fong-sweep-samples N]
+    python -m sim.paper [--samples N] [--table2-samples N] [--sweep-samples N] [--fong-samples N]
+                        [--fong-sweep-samples N] [--ci]
                         [--workers 2] [--seed 0] [--out DIR]
 
 Writes ``DIR/paper_results.md`` (every table, with the sample counts and refusals), ``DIR/paper_results.json``
@@ -52,7 +53,7 @@ def experiments():
     """{key: (title, x label, [(x, Scenario)], kind)}; kind is "table" or "sweep"."""
     return {
         "table1": ("Table 1: 24 against 36 rotations (90 deg)", "rotations",
-                   [(24, BASE), (36, BASE.with_(n_rotations=36))], "table"),
+                   [(24, BASE), (36, BASE.with_(n_rotations=36))], "table1"),
         "table2": ("Table 2: rotation angle (24 rotations)", "angle, deg",
                    [(a, BASE.with_(angle_deg=float(a))) for a in (90, 180, 270, 360)], "table"),
         "fig2": ("Fig. 2: gyro white noise (reference noise 0)", "gyro noise, rad/s",
@@ -66,7 +67,8 @@ def experiments():
     }
 
 
-def run_all(samples, sweep_samples, fong_samples, fong_sweep_samples, seed=0, workers=2, only=None, log=print):
+def run_all(samples, table2_samples, sweep_samples, fong_samples, fong_sweep_samples, seed=0, workers=2, only=None,
+            log=print):
     """Run every experiment (a scenario shared by several runs once, at the largest size asked for it).
 
     Returns ``({key: [(x, MonteCarloResult)]}, {key: wall seconds})``.
@@ -76,7 +78,8 @@ def run_all(samples, sweep_samples, fong_samples, fong_sweep_samples, seed=0, wo
         exps = {k: v for k, v in exps.items() if k in only}
     sizes = {}
     for key, (_, _, points, kind) in exps.items():
-        n, nf = (samples, fong_samples) if kind == "table" else (sweep_samples, fong_sweep_samples)
+        n, nf = {"table1": (samples, fong_samples), "table": (table2_samples, fong_samples),
+                 "sweep": (sweep_samples, fong_sweep_samples)}[kind]
         for _, sc in points:
             old = sizes.get(sc, (0, 0))
             sizes[sc] = (max(old[0], n), max(old[1], nf))
@@ -204,7 +207,8 @@ def write_outputs(results, walls, args, out):
         "",
         f"Command: `python -m sim.paper {' '.join(args.argv)}` (seed {args.seed}, {args.workers} worker(s)).",
         "",
-        f"Samples per point: tables {args.samples} for the cross-product, {args.fong_samples} for Fong; "
+        f"Samples per point: Table 1 {args.samples} and Table 2 {args.table2_samples} for the cross-product, "
+        f"{args.fong_samples} for Fong; "
         f"figures {args.sweep_samples} for the cross-product, {args.fong_sweep_samples} for Fong (Fong's "
         "iterative solve takes about 1 s, so it runs on the first samples of the same random draws only).",
         "",
@@ -244,19 +248,26 @@ def write_outputs(results, walls, args, out):
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     p = argparse.ArgumentParser(prog="python -m sim.paper", description=__doc__.split("\n\n")[0])
-    p.add_argument("--samples", type=int, default=1000, help="cross-product samples per table point")
-    p.add_argument("--sweep-samples", type=int, default=200, help="cross-product samples per figure point")
-    p.add_argument("--fong-samples", type=int, default=30, help="Fong samples per table point (~1 s each)")
-    p.add_argument("--fong-sweep-samples", type=int, default=10, help="Fong samples per figure point")
+    p.add_argument("--samples", type=int, default=1000, help="cross-product samples per Table 1 point")
+    p.add_argument("--table2-samples", type=int, default=200, help="cross-product samples per Table 2 point")
+    p.add_argument("--sweep-samples", type=int, default=100, help="cross-product samples per figure point")
+    p.add_argument("--fong-samples", type=int, default=10, help="Fong samples per table point (~1 s each)")
+    p.add_argument("--fong-sweep-samples", type=int, default=3, help="Fong samples per figure point")
     p.add_argument("--workers", type=int, default=2, help="processes (the machine has 2 cores)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--only", nargs="*", choices=sorted(experiments()), help="run only these experiments")
+    p.add_argument("--ci", action="store_true",
+                   help="the reduced CI size: 20 / 10 / 5 cross-product samples (Table 1 / Table 2 / figures), "
+                        "Fong on 1 sample per table point and none in the figures")
     p.add_argument("--out", default="paper-results", metavar="DIR", help="folder for the tables and figures")
     args = p.parse_args(argv)
     args.argv = argv
+    if args.ci:
+        args.samples, args.table2_samples, args.sweep_samples = 20, 10, 5
+        args.fong_samples, args.fong_sweep_samples = 1, 0
     t0 = time.perf_counter()
-    results, walls = run_all(args.samples, args.sweep_samples, args.fong_samples, args.fong_sweep_samples,
-                             args.seed, args.workers, args.only)
+    results, walls = run_all(args.samples, args.table2_samples, args.sweep_samples, args.fong_samples,
+                             args.fong_sweep_samples, args.seed, args.workers, args.only)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, ".paper_results.pickle"), "wb") as fh:  # rewrite the outputs without a rerun
         pickle.dump((results, walls, args), fh)

@@ -105,7 +105,7 @@ def test_seeded_and_independent_of_workers():
 
 
 def test_sim_paper_writes_tables_and_figures(tmp_path):
-    rc = paper.main(["--only", "table2", "fig4", "--samples", "2", "--fong-samples", "0", "--sweep-samples", "2",
+    rc = paper.main(["--only", "table2", "fig4", "--table2-samples", "2", "--fong-samples", "0", "--sweep-samples", "2",
                      "--fong-sweep-samples", "0", "--workers", "1", "--out", str(tmp_path)])
     assert rc == 0
     md = (tmp_path / "paper_results.md").read_text()
