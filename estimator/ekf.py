@@ -105,11 +105,13 @@ class EKFOptions:
     ``last`` and in the batch result, counted in ``n_updates["attitude_resets"]``; 0 disables it;
     recover_min_deg: the reset happens only when the world-frame specific force averaged over those rejected
     updates is more than this many degrees from "up" (linear acceleration averages out, a lost attitude
-    does not).
+    does not); recover_realign_deg: below this (degrees) the reset only re-opens the attitude covariance (to
+    twice the averaged error) and the regular gated updates correct it; above it the error is beyond the
+    small-angle measurement model, and the attitude is first turned in closed form (:meth:`_lost_attitude`).
     """
 
     update_every: int | None = None
-    update_rate: float = 20.0
+    update_rate: float = 10.0
     mag_mode: str = "field"
     mag_ref: np.ndarray | None = None
     init_tilt_std: float = 0.02

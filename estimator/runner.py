@@ -30,7 +30,7 @@ import numpy as np
 
 from initcal import quaternion as qt
 
-from .ekf import ATT, inv_small, jacobian_weight
+from .ekf import ATT, inv_small
 
 
 class EKFResult(TypedDict):
@@ -139,13 +139,13 @@ def run_reference(ekf, t, gyro, acc, mag=None) -> EKFResult:
 _EMA_CACHE = {}
 
 
-def _smooth(w, dt, ekf):
+def _smooth(w, dt, ekf, uniform=False):
     """The exponential smoothing ``ws_k = ws_{k-1} + a_k (w_k - ws_{k-1})``, ``a_k = min(1, dt_k / tau)``,
     over a block (updates ``ekf.w_smooth``); uniform steps use a cached (n, n) weight matrix."""
     tau = ekf.options.jacobian_tau
     n = len(w)
     d0 = float(dt[0])
-    if n > 1 and dt[-1] == d0 and np.all(dt == d0):
+    if n > 1 and (uniform or np.all(dt == d0)):
         key = (n, d0, tau)
         if key not in _EMA_CACHE:
             a = min(1.0, d0 / tau)
@@ -283,6 +283,10 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
     ue = ekf.update_every
     quat = res["quat"]
     wts = np.empty((ue, 8))  # per-sample weights of the block sums (see below)
+    AM = np.concatenate([acc_z, mag_z if use_mag else np.zeros_like(acc_z)], axis=1)  # (N, 6)
+    diag_acc, diag_mag = np.array([0, 7, 14]), np.array([3, 10, 17])
+    uniform = N > 2 and bool(np.all(dts[1:] == dts[1]))
+    shrink = ekf.options.jacobian_shrink > 0
     i = start
     while i < N:
         n = min(ue - ekf.count, N - i)
@@ -290,43 +294,52 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
         dt = dts[i:j]
         M = ekf.M
         w = (gyro[i:j] - ekf.b) @ M.T
-        # nominal attitude: rotations exp(w dt), their prefix product, q_k = q_0 ⊗ C_k
+        # nominal attitude: rotations exp(w dt), their prefix product, q_k = q_0 ⊗ C_k (normalised at the end)
         v = w * dt[:, None]
-        ang = np.sqrt((v * v).sum(axis=1))
+        h = np.maximum(0.5 * np.sqrt((v * v).sum(axis=1)), 1e-300)
         dq = np.empty((n, 4))
-        h = np.maximum(0.5 * ang, 1e-300)
         dq[:, 0] = np.cos(h)
         dq[:, 1:] = v * (0.5 * np.sin(h) / h)[:, None]
         C = _prefix_product(dq) if n > 1 else dq
         qw, qx, qy, qz = ekf.q.tolist()
-        qn = C @ np.array([[qw, qx, qy, qz], [-qx, qw, qz, -qy], [-qy, -qz, qw, qx], [-qz, qy, -qx, qw]])
-        qn /= (np.sqrt((qn * qn).sum(axis=1)) * np.where(qn[:, 0] < 0, -1.0, 1.0))[:, None]
-        qs = np.concatenate([ekf.q[None, :], qn])
+        qs = np.empty((n + 1, 4))
+        qs[0] = ekf.q
+        qs[1:] = C @ np.array([[qw, qx, qy, qz], [-qx, qw, qz, -qy], [-qy, -qz, qw, qx], [-qz, qy, -qx, qw]])
         Rm = _matrices(qs)  # (n+1, 9): start of step k = Rm[k], end = Rm[k+1]
         # transition: S = sum_k G_k with G_k = -[A_k kron(I, w_k^T), A_k], A_k = dt_k R_{k-1} M, from the sums
-        # Tw = sum_k dt_k R_{k-1} (x) w_k and Tb = sum_k dt_k R_{k-1}; the tau-weighted twins give
+        # Tw = sum_k dt_k R_{k-1} (x) wJ_k and Tb = sum_k dt_k R_{k-1}; the tau-weighted twins give
         # sum_k dt_k B_k = sum_j G_j tau_j (tau_j = time elapsed in the block before step j), the cross noise term.
-        tau = np.cumsum(dt) - dt
         wt = wts[:n]
-        ws = _smooth(w, dt, ekf)
-        vj = v * jacobian_weight(ws, dt, ekf)
+        if shrink:
+            ws = _smooth(w, dt, ekf, uniform)
+            r2 = ws * ws
+            kk = (ekf.options.jacobian_shrink**2 * noise.gyro_noise**2 * float((M * M).sum()) / 3.0)
+            vj = v * (r2 / (r2 + (kk / dt)[:, None]))
+        else:
+            vj = v
+        tau = np.cumsum(dt) - dt
         wt[:, 0:3] = vj
         wt[:, 3] = dt
         wt[:, 4:7] = vj * tau[:, None]
         wt[:, 7] = dt * tau
         T = Rm[:-1].T @ wt  # (9, 8): rows (a, l) of R, columns the weights
-        Tw = T[:, 0:3].reshape(3, 3, 3)
-        Tw2 = T[:, 4:7].reshape(3, 3, 3)
+        # S_D[a, i, j] = -sum_l M[l, i] Tw[a, l, j]: one broadcast matmul for S and its tau twin
+        SD = M.T @ T[:, [0, 1, 2, 4, 5, 6]].reshape(3, 3, 6)  # (3, 3, 6): [a, i, (j | tau j)]
+        Sb = T[:, [3, 7]].reshape(3, 3, 2)
         S = np.empty((3, 12))
         S2 = np.empty((3, 12))
-        S[:, :9] = -np.einsum("li,alj->aij", M, Tw).reshape(3, 9)
-        S[:, 9:] = -T[:, 3].reshape(3, 3) @ M
-        S2[:, :9] = -np.einsum("li,alj->aij", M, Tw2).reshape(3, 9)
-        S2[:, 9:] = -T[:, 7].reshape(3, 3) @ M
+        S[:, :9] = -SD[:, :, :3].reshape(3, 9)
+        S2[:, :9] = -SD[:, :, 3:].reshape(3, 9)
+        S[:, 9:] = -Sb[:, :, 0] @ M
+        S2[:, 9:] = -Sb[:, :, 1] @ M
         # gyro noise: sum_k qg2 dt_k R_{k-1} M M^T R_{k-1}^T
-        RM = (Rm[:-1].reshape(n, 3, 3) @ M) * np.sqrt(dt)[:, None, None]
-        Ac = RM.transpose(1, 0, 2).reshape(3, 3 * n)
-        Qaa = qg2 * (Ac @ Ac.T)
+        RM = Rm[:-1].reshape(n, 3, 3) @ M
+        if uniform:
+            Ac = RM.transpose(1, 0, 2).reshape(3, 3 * n)
+            Qaa = (qg2 * float(dt[0])) * (Ac @ Ac.T)
+        else:
+            Ac = (RM * np.sqrt(dt)[:, None, None]).transpose(1, 0, 2).reshape(3, 3 * n)
+            Qaa = qg2 * (Ac @ Ac.T)
         P = ekf.P
         Pap = P[ATT, 3:]
         X = Pap + S @ P[3:, 3:]
@@ -335,21 +348,22 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
         P[ATT, 3:] = X + S2 * W
         P[3:, ATT] = P[ATT, 3:].T
         P[3:, 3:] += np.diag(W * dt.sum())
-        ekf.q = qn[-1].copy()
+        qe = qs[-1]
+        ekf.q = qe / (math.sqrt(float(qe @ qe)) * (-1.0 if qe[0] < 0 else 1.0))
         ekf.n_samples += n
-        # pending world-frame averages: sum_k R_k a_k as one (3, 3n) @ (3n,) product
-        Re = Rm[1:].reshape(n, 3, 3).transpose(1, 0, 2).reshape(3, 3 * n)
+        # pending world-frame averages sum_k R_k a_k (and m_k): traces of one (9, 6) product
+        Y = (Rm[1:].T @ AM[i:j]).reshape(3, 18)
         ca = acc_cnt[j] - acc_cnt[i]
         if ca:
-            ekf.acc_sum = ekf.acc_sum + Re @ acc_z[i:j].reshape(3 * n)
+            ekf.acc_sum = ekf.acc_sum + Y[:, diag_acc].sum(axis=1)
             ekf.acc_n += int(ca)
         if use_mag:
             cm = mag_cnt[j] - mag_cnt[i]
             if cm:
-                ekf.mag_sum = ekf.mag_sum + Re @ mag_z[i:j].reshape(3 * n)
+                ekf.mag_sum = ekf.mag_sum + Y[:, diag_mag].sum(axis=1)
                 ekf.mag_n += int(cm)
         ekf.count += n
-        quat[i:j] = qn
+        quat[i:j] = qs[1:]
         if ekf.count >= ue:
             stacked, last = ekf.gated_measurements()
             if stacked is not None:
@@ -359,6 +373,7 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
             _record_last(res, j - 1, last)
             recorded[j - 1] = True
         i = j
+    quat /= (np.sqrt((quat * quat).sum(axis=1)) * np.where(quat[:, 0] < 0, -1.0, 1.0))[:, None]
     # forward-fill the per-update records
     idx = np.maximum.accumulate(np.where(recorded, np.arange(N), 0))
     for key in ("D", "b", "D_std", "b_std", "attitude_std"):

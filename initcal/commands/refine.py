@@ -26,8 +26,8 @@ def add_arguments(p):
                    help="magnetometer use: 3-D field (default), heading only, or not at all")
     p.add_argument("--mag-ref", default=None, metavar="N,E,D",
                    help="reference field in NED, magnetometer unit (default: the first sample, heading = magnetic north)")
-    p.add_argument("--update-rate", type=float, default=20.0,
-                   help="accelerometer/magnetometer update rate, Hz (samples in between are averaged; default 20)")
+    p.add_argument("--update-rate", type=float, default=10.0,
+                   help="accelerometer/magnetometer update rate, Hz (samples in between are averaged; default 10)")
     p.add_argument("--gyro-noise", type=float, default=None, help="gyro white noise density, rad/s/sqrt(Hz)")
     p.add_argument("--bias-rw", type=float, default=None, help="bias random walk density, output unit/sqrt(s)")
     p.add_argument("--matrix-rw", type=float, default=None, help="random walk density of each entry of D, 1/sqrt(s)")
