@@ -471,7 +471,7 @@ NB03 = [
     The calibration enters the attitude error through the *rates*: $D$ is only observable when the body turns,
     each column through the rate about that axis.
 
-    **Updates** (averaged over 5 samples, in the world frame): the accelerometer, $y = \bar f_w - (0,0,-g)$,
+    **Updates** (at 20 Hz; the samples of an update interval averaged in the world frame): the accelerometer, $y = \bar f_w - (0,0,-g)$,
     $H = [[v]_\times, 0, 0]$, gated by $|\,|a| - g\,|$ and a χ² test on the innovation; the magnetometer
     likewise against the reference field. Joseph form, then the reset $q \leftarrow \exp(\hat\varepsilon)\otimes q$.
 
@@ -653,10 +653,12 @@ NB04 = [
 
     $$\min_{q_{0..K},\,\theta}\ \|\theta - \theta_0\|^2_{P_0^{-1}}
       + \sum_k \big\| \mathrm{Log}\big(\Delta q_k(\theta)^{-1} \otimes q_k^{-1}\otimes q_{k+1}\big)\big\|^2_{\Sigma_g^{-1}}
-      + \sum_k \rho\big(\| R(q_k)\bar a_k + g\,e_z \|^2_{\Sigma_a^{-1}}\big)
-      + \sum_k \rho\big(\| R(q_k)\bar m_k - m_{ned} \|^2_{\Sigma_m^{-1}}\big),$$
+      + \sum_k \rho\big(\| \bar a_k - R(q_k)^\top (0, 0, -g) \|^2_{\Sigma_a^{-1}}\big)
+      + \sum_k \rho\big(\| \bar m_k - R(q_k)^\top m_{ned} \|^2_{\Sigma_m^{-1}}\big),$$
 
-    with the prior $(\theta_0, P_0)$, whitened gyro residuals, and a robust (Cauchy) loss $\rho$ on the
+    with the prior $(\theta_0, P_0)$, the gyro residual whitened in the gyro's output unit (the noise is white
+    there, so the rate error $D^{-1}n$ is whitened by $D$), $\bar a_k$, $\bar m_k$ the gated samples of the knot's
+    window averaged in its body frame, and a robust (Cauchy) loss $\rho$ on the
     accelerometer and magnetometer residuals so that acceleration bursts lose their influence (then a
     χ²-gated least-squares refit). The covariance of $\theta$ is the inverse Gauss–Newton Hessian at the
     optimum. Being a batch solution it is the reference the EKF is compared with.
