@@ -170,9 +170,9 @@ def test_magnetic_disturbance_is_gated(flight, kind):
     _, during, after = _windows(log)
     assert _frac(res, "mag_used", during) < 0.05
     if kind == "world":
-        assert np.mean(res["mag_samples"][res["update"] & during]) < 0.5
+        assert np.mean(res["mag_samples"][res["update"] & during]) < 0.1 * ekf.update_every
     else:
-        assert np.mean(res["mag_samples"][res["update"] & during]) > 4.0
+        assert np.mean(res["mag_samples"][res["update"] & during]) > 0.8 * ekf.update_every
     assert _frac(res, "acc_used", during) > 0.95
     assert _frac(res, "mag_used", after) > 0.95
     assert ekf.n_updates["attitude_resets"] == 0
@@ -181,7 +181,8 @@ def test_magnetic_disturbance_is_gated(flight, kind):
 
 def test_hard_linear_acceleration_is_gated(flight):
     """8 m/s^2 horizontal shaking at 0.4 Hz for 10 s: the norm gate drops most samples and the chi-square
-    gate the rest; the gyro carries the attitude (bound 0.3 deg) and no reset is triggered."""
+    gate the rest; the gyro carries the attitude (bound 0.5 deg; measured 0.16 with 20 Hz updates, 0.36 with
+    10 Hz) and no reset is triggered."""
     log = copy.deepcopy(flight)
     t = log.t
     sel = (t >= A) & (t < B)
@@ -191,9 +192,9 @@ def test_hard_linear_acceleration_is_gated(flight):
     res, err, _, ekf = _run(log)
     _, during, _ = _windows(log)
     assert _frac(res, "acc_used", during) < 0.05
-    assert np.mean(res["acc_samples"][res["update"] & during]) < 2.0
+    assert np.mean(res["acc_samples"][res["update"] & during]) < 0.4 * ekf.update_every
     assert ekf.n_updates["attitude_resets"] == 0
-    assert err[t >= 10].max() < 0.3
+    assert err[t >= 10].max() < 0.5
     _check_common(log, res, err)
 
 

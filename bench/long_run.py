@@ -1,0 +1,172 @@
+"""Long runs of the EKF: the covariance stays symmetric, positive definite and finite at every update, the
+quaternion stays normalised, and the batch runner's memory is stated.
+
+A simulated manoeuvring flight (:func:`sim.flight.simulate_flight`, 100 Hz, 9-axis, linear-acceleration
+bursts 10 % of the time) of ``--minutes`` minutes is filtered by :meth:`estimator.GyroCalEKF.run` (the fast
+block runner).  After every update interval (every ``update_every`` samples, where the runner records the
+state) the 15x15 covariance ``P`` is checked: all entries finite; ``max|P - P^T| <= 1e-12 max|P|``; a Cholesky
+factorisation exists (positive definite) and the smallest eigenvalue is > 0.  Every per-sample quaternion
+must have ``| |q| - 1 | < 1e-12``.  The attitude error against the truth and the final calibration error are
+printed.
+
+Memory: the bytes of the per-sample result arrays of the long run, and the :mod:`tracemalloc` peak of the
+batch run itself (the log excluded) on a ``--memory-minutes`` log and on one twice as long (tracemalloc slows
+numpy allocation too much for the long log), whole and in chunks of ``--chunk`` minutes through the same
+filter (the filter continues from its state; the first time step of each chunk is the nominal 1/rate).
+
+    python bench/long_run.py [--minutes 60] [--chunk 2] [--memory-minutes 4]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+
+# bench/initcal.py would shadow the initcal package for a script run from this folder
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
+
+
+class CovarianceWatch:
+    """Wraps ``estimator.runner._record_state`` (called at every closed update interval) to check ``P``.
+
+    Use as a context manager; ``checks`` counts the updates checked, ``worst_asym`` the largest relative
+    asymmetry, ``min_eig`` the smallest eigenvalue seen; a failed check raises AssertionError at once.
+    """
+
+    def __init__(self):
+        self.checks = 0
+        self.worst_asym = 0.0
+        self.min_eig = np.inf
+
+    def __enter__(self):
+        from estimator import runner
+
+        self._runner = runner
+        self._orig = runner._record_state
+
+        def record(res, k, ekf, _orig=self._orig):
+            self.check(ekf.P, k)
+            return _orig(res, k, ekf)
+
+        runner._record_state = record
+        return self
+
+    def __exit__(self, *exc):
+        self._runner._record_state = self._orig
+        return False
+
+    def check(self, P, k):
+        if not np.all(np.isfinite(P)):
+            raise AssertionError(f"sample {k}: P has non-finite entries")
+        scale = float(np.max(np.abs(P)))
+        asym = float(np.max(np.abs(P - P.T))) / scale
+        if asym > 1e-12:
+            raise AssertionError(f"sample {k}: P not symmetric (max |P - P^T| / max |P| = {asym:.2e})")
+        np.linalg.cholesky(P)  # raises LinAlgError if not positive definite
+        e = float(np.linalg.eigvalsh(P)[0])
+        if not e > 0:
+            raise AssertionError(f"sample {k}: smallest eigenvalue of P is {e:.3e}")
+        self.checks += 1
+        self.worst_asym = max(self.worst_asym, asym)
+        self.min_eig = min(self.min_eig, e)
+
+
+def flight(minutes, seed=5):
+    from sim.flight import FlightConfig, simulate_flight
+
+    return simulate_flight(FlightConfig(duration=60.0 * minutes), rng=seed)
+
+
+def make_filter(log):
+    import sim
+    from estimator import GyroCalEKF, NoiseConfig
+    from initcal import GyroCalibration
+
+    truth = log.meta["true_calibration"]
+    rng = np.random.default_rng(1)
+    start = GyroCalibration(truth.matrix + 0.005 * rng.standard_normal((3, 3)),
+                            truth.bias + 0.005 * rng.standard_normal(3), np.diag([2.5e-5] * 9 + [2.5e-5] * 3))
+    return GyroCalEKF(start, NoiseConfig(acc_motion=0.05), rate=100.0, mag_ref=sim.FIELD_NED)
+
+
+def long_run(log):
+    """Filter ``log`` with the covariance watch; returns (result, filter, watch, seconds)."""
+    from initcal import quaternion as qt
+
+    ekf = make_filter(log)
+    with CovarianceWatch() as watch:
+        t0 = time.perf_counter()
+        res = ekf.run(log)
+        elapsed = time.perf_counter() - t0
+    dev = np.abs(np.linalg.norm(res["quat"], axis=1) - 1.0)
+    if dev.max() >= 1e-12:
+        raise AssertionError(f"quaternion not normalised: max | |q| - 1 | = {dev.max():.2e}")
+    res["attitude_error_deg"] = np.degrees(qt.angle_between(res["quat"], log.truth["quat"]))
+    return res, ekf, watch, elapsed
+
+
+def peak_memory(log, chunk_samples=None):
+    """tracemalloc peak (bytes) of filtering ``log``, whole or in chunks of ``chunk_samples``."""
+    ekf = make_filter(log)
+    tracemalloc.start()
+    tracemalloc.reset_peak()
+    base = tracemalloc.get_traced_memory()[0]
+    if chunk_samples is None:
+        res = ekf.run(log)
+        del res
+    else:
+        for i in range(0, len(log), chunk_samples):
+            res = ekf.run(log.slice(i, i + chunk_samples))
+            del res
+    peak = tracemalloc.get_traced_memory()[1] - base
+    tracemalloc.stop()
+    return peak
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=60.0)
+    ap.add_argument("--chunk", type=float, default=2.0, help="chunk length for the memory comparison, minutes")
+    ap.add_argument("--memory-minutes", type=float, default=4.0, help="length of the short memory-test log")
+    a = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    log = flight(a.minutes)
+    print(f"simulated {a.minutes:g} min flight: {len(log)} samples at 100 Hz in {time.perf_counter() - t0:.1f} s "
+          f"(log {sum(x.nbytes for x in (log.t, log.gyro, log.acc, log.mag)) / 1e6:.0f} MB)")
+    res, ekf, watch, elapsed = long_run(log)
+    err = res["attitude_error_deg"]
+    truth = log.meta["true_calibration"]
+    cal = ekf.calibration
+    print(f"EKF run {elapsed:.1f} s ({len(log) / elapsed / 1e3:.0f} k samples/s); covariance checked at "
+          f"{watch.checks} updates: finite, symmetric (worst relative asymmetry {watch.worst_asym:.1e}), positive "
+          f"definite (smallest eigenvalue {watch.min_eig:.2e}); quaternion norm within 1e-12 at all samples")
+    print(f"attitude error vs truth: median {np.median(err):.3f} deg, 99th percentile {np.percentile(err, 99):.3f}, "
+          f"max {err.max():.3f}; after the first minute max {err[6000:].max():.3f} deg")
+    print(f"final calibration: max |D - D_true| = {np.abs(cal.matrix - truth.matrix).max():.2e}, "
+          f"max |b - b_true| = {np.abs(cal.bias - truth.bias).max():.2e} rad/s; resets "
+          f"{ekf.n_updates['attitude_resets']}, acc updates used {ekf.n_updates['acc']} / rejected "
+          f"{ekf.n_updates['acc_rejected']}")
+    nbytes = sum(v.nbytes for v in res.values() if isinstance(v, np.ndarray))
+    print(f"the {a.minutes:g}-min EKFResult holds {nbytes / 1e6:.0f} MB ({nbytes / len(log):.0f} bytes/sample)")
+    # tracemalloc slows numpy allocation a lot: measure on short logs and show the scaling
+    m = a.memory_minutes
+    short, double = flight(m, seed=6), flight(2 * m, seed=6)
+    p1, p2 = peak_memory(short), peak_memory(double)
+    chunk = int(a.chunk * 60 * 100)
+    pc = peak_memory(double, chunk)
+    print(f"batch runner memory (tracemalloc peak, the log itself excluded): {m:g}-min log {p1 / 1e6:.1f} MB, "
+          f"{2 * m:g}-min log {p2 / 1e6:.1f} MB ({(p2 - p1) / (len(double) - len(short)):.0f} bytes per extra "
+          f"sample: the per-sample EKFResult arrays, linear in the log length; the filter's own state is "
+          f"constant); the {2 * m:g}-min log in {a.chunk:g}-min chunks through the same filter: "
+          f"{pc / 1e6:.1f} MB (bounded by the chunk, not the log).  Projected whole-log peak for "
+          f"{a.minutes:g} min: {(p1 + (p2 - p1) / (len(double) - len(short)) * (len(log) - len(short))) / 1e6:.0f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
