@@ -1,7 +1,8 @@
 """Solve time and peak memory of the batch smoother (estimator.smoother) for 1, 2, 5 and 10 minutes of 100 Hz.
 
 Each size runs in a fresh subprocess (so that peak memory is that run's own): a simulated manoeuvring flight
-(:func:`sim.flight.simulate_flight`, 1 % matrix errors, acceleration bursts, magnetometer), then
+(:func:`sim.flight.simulate_flight` with its defaults: 1 % matrix errors, bias random walk 1e-5 rad/s/sqrt(s),
+acceleration bursts, magnetometer), then
 ``smooth(log, prior, NoiseConfig(), mag_field_ned=FIELD_NED)`` (EKF initialisation included in the time).
 Reported: wall and CPU time of ``smooth``, IPOPT iterations and relinearisations, knots, peak resident memory
 of the process (``resource.getrusage(RUSAGE_SELF).ru_maxrss``, includes Python + CasADi + the simulated log),
@@ -44,8 +45,9 @@ from sim.flight import random_calibration, simulate_flight
 from sim.sensors import FIELD_NED
 minutes, knot = float(sys.argv[1]), float(sys.argv[2])
 rng = np.random.default_rng(2024)
-truth = random_calibration(rng)
-log = simulate_flight(duration=60.0 * minutes, truth=truth, rng=rng, bias_rw=0.0)
+truth0 = random_calibration(rng)
+log = simulate_flight(duration=60.0 * minutes, truth=truth0, rng=rng)  # sim defaults: bias random walk 1e-5
+truth = GyroCalibration(truth0.matrix, log.truth["gyro_bias"][-1])  # b at the end of the log
 prior = GyroCalibration.identity(matrix_std=0.02, bias_std=0.02)
 t0, c0 = time.perf_counter(), time.process_time()
 res = smooth(log, prior, NoiseConfig(), mag_field_ned=FIELD_NED, knot_interval=knot)
