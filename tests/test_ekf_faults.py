@@ -251,6 +251,42 @@ def test_broad_magnet_trial_field_mode_gates_the_disturbed_magnetometer(magnet):
     assert np.all(np.isfinite(res_f["quat"]))
 
 
+
+def _norm_gate_share(log, res, ekf, mask):
+    """Mean share of the samples of the update intervals that close in ``mask`` which passed the norm gate."""
+    return float(res["acc_samples"][res["update"] & mask].mean()) / ekf.update_every
+
+
+@pytest.mark.parametrize("mag_mode", ["field", "off"])
+def test_broad_tapping_trial_taps_are_gated(mag_mode):
+    """BROAD trial 25 (translation with finger taps, 18 s cut): the update intervals holding a tap (|a| more
+    than 5 m/s^2 from g) pass under 20 % of their samples through the norm gate (elsewhere in the motion
+    ~67 %); no attitude reset; inclination error below 3 deg throughout the motion (measured max 0.7-2.7
+    deg depending on the magnetometer and update rate), heading below 5 deg."""
+    from initcal.readers.broad import read_broad
+
+    log = read_broad(os.path.join(DATA, "25_disturbed_tapping_B_cut.hdf5"))
+    rate = log.rate
+    rest = slice(0, int(4 * rate))
+    noise = NoiseConfig(gyro_noise=float(np.mean(log.gyro[rest].std(axis=0))) / np.sqrt(rate),
+                        acc_noise=float(np.mean(log.acc[rest].std(axis=0))),
+                        mag_noise=float(np.mean(log.mag[rest].std(axis=0))), acc_motion=0.1)
+    ekf = GyroCalEKF(GyroCalibration(np.eye(3), np.zeros(3), np.diag([1e-4] * 12)), noise, rate=rate,
+                     mag_mode=mag_mode)
+    res = ekf.run(log)
+    tap = np.abs(np.linalg.norm(log.acc, axis=1) - ekf.noise.gravity) > 5.0
+    closes = np.flatnonzero(res["update"])
+    holds_tap = np.zeros(len(log), bool)
+    holds_tap[closes] = [tap[a + 1 : b + 1].any() for a, b in zip(np.r_[-1, closes[:-1]], closes)]
+    mv = log.truth["movement"]
+    assert holds_tap.sum() >= 3
+    assert _norm_gate_share(log, res, ekf, holds_tap) < 0.2
+    assert _norm_gate_share(log, res, ekf, mv & ~holds_tap) > 0.5
+    assert ekf.n_updates["attitude_resets"] == 0
+    incl, head = _broad_errors(log, res)
+    assert incl.max() < 3.0 and head.max() < 5.0
+
+
 @pytest.mark.xfail(strict=True, reason="known limitation: in heading mode the 1-D gate lets the magnet's field "
                    "through (mag_used 16 %, heading RMS 38 deg measured); use mag_mode='field' near magnets")
 def test_broad_magnet_trial_heading_mode(magnet):
