@@ -18,8 +18,9 @@ Model (frames: world = NED, body = sensor; quaternions body->NED, scalar first; 
   ending at each sample, the real dt; the convention of :mod:`sim.flight` and the EKF) through the current
   calibration ``thetabar = (D, b)`` into ``dQ_k`` together with its Jacobian ``J_k`` (3x12) with respect to
   ``theta`` (on-manifold preintegration), so that ``dQ_k(theta) ≈ dQ_k ⊗ E(J_k (theta - thetabar))``.
-  Residual: ``r_g = D 2 vec( (q_k ⊗ dQ_k(theta))^* ⊗ q_{k+1} ) / (gyro_noise sqrt(t_{k+1} - t_k))`` (the gyro
-  noise is white in the output unit, so the rate error ``inv(D) n`` is whitened by ``D``).
+  Residual: ``r_g = (D / s) 2 vec( (q_k ⊗ dQ_k(theta))^* ⊗ q_{k+1} ) / (gyro_noise sqrt(t_{k+1} - t_k))``,
+  ``s = |det D|^(1/3)`` (the gyro noise is white in the output unit, so the rate error ``inv(D) n`` is whitened
+  by ``D``; ``gyro_noise`` is in rad/s/sqrt(Hz), i.e. the output noise divided by the gyro's scale).
   The linearisation in ``theta`` is removed by relinearisation: after each IPOPT solve the nominal trajectory
   and ``thetabar`` move to the solution and the gyro is preintegrated again, until the step is negligible
   (``outer`` iterations, usually 3).  At the fixed point the model is the full nonlinear one.
@@ -602,8 +603,10 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
         # sign continuity of consecutive nominal knots with the prediction
         A = qt.multiply(qt.conjugate(qbar[:-1]), qbar[1:])
         A = np.where((np.sum(A * dq, axis=1) < 0)[:, None], -A, A)
-        # the gyro noise is white in the output unit: the rate error inv(D) n is whitened by D / sigma
-        Wg = D[None] / (cfg.gyro_noise * np.sqrt(dts))[:, None, None]
+        # the gyro noise is white in the output unit: the rate error inv(D) n is whitened by D / sigma_raw, with
+        # sigma_raw = gyro_noise (rad/s/sqrt(Hz)) times the gyro's scale |det D|^(1/3) (1 for a rad/s gyro)
+        scale = abs(np.linalg.det(D)) ** (1.0 / 3.0)
+        Wg = (D / scale)[None] / (cfg.gyro_noise * np.sqrt(dts))[:, None, None]
         PG = np.hstack([A, qt.conjugate(dq), jac.reshape(-1, 36), Wg.reshape(-1, 9)])
         Rbar = qt.to_matrix(qbar)
         a_w, n_a = _window_mean(qt.rotate(qs, log.acc), knots, acc_ok)

@@ -285,3 +285,20 @@ def test_real_broad_cut_against_optical_truth():
     incl = np.degrees(np.sqrt(np.mean((2 * np.arccos(np.clip(np.sqrt(e[:, 0] ** 2 + e[:, 3] ** 2), 0, 1))) ** 2)))
     assert total < 1.3, total  # measured 1.08 deg (EKF 1.39, offline VQF 0.43 on the same cut)
     assert incl < 1.0, incl  # measured 0.84 deg
+
+
+def test_gyro_in_degrees_per_second_gives_the_same_answer(flight):
+    """The model is unit-free: a deg/s gyro with D ~ 57.3 I gives D / 57.3 and b / 57.3 of the rad/s answer."""
+    import dataclasses
+
+    log, truth, res, _, _ = flight
+    k = 180.0 / np.pi
+    log_deg = dataclasses.replace(log, gyro=log.gyro * k, units={**log.units, "gyro": "deg/s"})
+    prior_deg = GyroCalibration(PRIOR.matrix * k, PRIOR.bias * k, PRIOR.covariance * k**2, unit="deg/s")
+    cfg = NoiseConfig()
+    res_deg = smooth(log_deg, prior_deg, dataclasses.replace(cfg, bias_rw=cfg.bias_rw * k),
+                     mag_field_ned=FIELD_NED, attitude_init="complementary")
+    z = (res_deg.calibration.vector / k - res.calibration.vector) / res.calibration.std
+    assert np.all(np.abs(z) < 0.05), z
+    np.testing.assert_allclose(res_deg.calibration.std / k, res.calibration.std, rtol=0.01)
+    assert res_deg.calibration.unit == "deg/s"
