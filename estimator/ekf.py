@@ -327,6 +327,27 @@ class GyroCalEKF(ExtendedKalmanFilter):
                                             "update_every": self.update_every})
 
     @property
+    def S(self):
+        """Innovation covariance ``H P H^T + R`` of the last update (filterpy's ``S``)."""
+        parts = self.__dict__.get("_S_parts")
+        if parts is not None:
+            Ha, Paa, R = parts
+            self._S = Ha @ Paa @ Ha.T + R
+            self._S_parts = None
+        return self._S
+
+    @S.setter
+    def S(self, value):
+        self._S = value
+        self._S_parts = None
+        self._SI = None
+
+    def set_lazy_S(self, Ha, Paa, R):
+        """Record the pieces of ``S = Ha Paa Ha^T + R`` (attitude-only H) to be multiplied out on access."""
+        self._S_parts = (Ha, Paa, R)
+        self._SI = None
+
+    @property
     def SI(self):
         """Inverse of the innovation covariance ``S`` of the last update (filterpy's ``SI``)."""
         if self._SI is None:

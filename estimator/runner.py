@@ -223,8 +223,7 @@ def _sparse_update(ekf, z, y, Ha, R):
     P = ekf.P
     ekf.z = z[:, None]
     ekf.y = y[:, None]
-    ekf.S = Ha @ P[ATT, ATT] @ Ha.T + R
-    ekf.SI = None  # computed on access
+    ekf.set_lazy_S(Ha, P[ATT, ATT].copy(), R)  # S (and SI) computed on access
     ekf.R = R
     ekf._log_likelihood = ekf._likelihood = ekf._mahalanobis = None
     m = len(y)
@@ -261,7 +260,10 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
         ekf.initialize(acc[0], mag[0] if use_mag else None)
         res["quat"][0] = ekf.q
         start = 1
-    _record_state(res, 0, ekf)
+    rec = np.empty((N, 27))  # per update: diag(P) (15), vec(D) (9), b (3); split into res at the end
+    rec[0, :15] = ekf.P.diagonal()
+    rec[0, 15:24] = ekf.D.ravel()
+    rec[0, 24:] = ekf.b
     recorded = np.zeros(N, bool)
     recorded[0] = True
     noise = ekf.noise
@@ -369,15 +371,23 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
             if stacked is not None:
                 _sparse_update(ekf, *stacked)
             quat[j - 1] = ekf.q
-            _record_state(res, j - 1, ekf)
+            r = rec[j - 1]
+            r[:15] = ekf.P.diagonal()
+            r[15:24] = ekf.D.ravel()
+            r[24:] = ekf.b
             _record_last(res, j - 1, last)
             recorded[j - 1] = True
         i = j
     quat /= (np.sqrt((quat * quat).sum(axis=1)) * np.where(quat[:, 0] < 0, -1.0, 1.0))[:, None]
     # forward-fill the per-update records
     idx = np.maximum.accumulate(np.where(recorded, np.arange(N), 0))
-    for key in ("D", "b", "D_std", "b_std", "attitude_std"):
-        res[key] = res[key][idx]
+    rec = rec[idx]
+    sd = np.sqrt(np.clip(rec[:, :15], 0.0, None))
+    res["attitude_std"] = sd[:, :3]
+    res["D_std"] = sd[:, 3:12].reshape(N, 3, 3)
+    res["b_std"] = sd[:, 12:]
+    res["D"] = rec[:, 15:24].reshape(N, 3, 3)
+    res["b"] = rec[:, 24:]
     ekf._sync_x()
     ekf.x_post = ekf.x.copy()
     ekf.P_post = ekf.P.copy()
