@@ -127,7 +127,7 @@ class EKFOptions:
 
 
 def quat_exp(x, y, z):
-    """Unit quaternion (4,) of the small rotation vector (x, y, z), rad (scalar Python floats)."""
+    """Unit quaternion (4,) of the rotation vector (x, y, z), rad (scalar Python floats; exact)."""
     a = math.sqrt(x * x + y * y + z * z)
     k = math.sin(0.5 * a) / a if a > 1e-9 else 0.5 - a * a / 48.0
     return np.array([math.cos(0.5 * a), k * x, k * y, k * z])
@@ -405,7 +405,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         alpha = min(1.0, dt / self.options.jacobian_tau)
         self.w_smooth = self.w_smooth + alpha * (w - self.w_smooth)
         wj = w * jacobian_weight(self.w_smooth, dt, self)
-        A = dt * qt.to_matrix(self.q) @ self.M
+        A = dt * quat_matrix(self.q) @ self.M
         F = np.eye(15)
         F[ATT, MAT] = -A @ np.kron(np.eye(3), wj[None, :])
         F[ATT, BIAS] = -A
@@ -416,7 +416,8 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self.F, self.Q = F, Q
         self.P = F @ self.P @ F.T + Q
         self.P = 0.5 * (self.P + self.P.T)
-        self.q = qt.normalize(qt.multiply(self.q, qt.from_rotvec(w * dt)))
+        v = w * dt
+        self.q = quat_mul(self.q, quat_exp(float(v[0]), float(v[1]), float(v[2])))
         self.n_samples += 1
         self._sync_x()
         self.x_prior = self.x.copy()
@@ -490,7 +491,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
     def accumulate(self, acc, mag=None):
         """Add one sample's accelerometer (and magnetometer) reading, rotated to NED through the current
         nominal attitude, to the pending averages if it passes the norm gates."""
-        Rq = qt.to_matrix(self.q)
+        Rq = quat_matrix(self.q)
         acc = np.asarray(acc, dtype=float)
         if abs(math.sqrt(acc @ acc) - self.noise.gravity) < self.noise.acc_gate:
             self.acc_sum = self.acc_sum + Rq @ acc
