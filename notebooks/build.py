@@ -471,7 +471,7 @@ NB03 = [
     The calibration enters the attitude error through the *rates*: $D$ is only observable when the body turns,
     each column through the rate about that axis.
 
-    **Updates** (at 20 Hz; the samples of an update interval averaged in the world frame): the accelerometer, $y = \bar f_w - (0,0,-g)$,
+    **Updates** (at `EKFOptions.update_rate`; the samples of an update interval averaged in the world frame): the accelerometer, $y = \bar f_w - (0,0,-g)$,
     $H = [[v]_\times, 0, 0]$, gated by $|\,|a| - g\,|$ and a χ² test on the innovation; the magnetometer
     likewise against the reference field. Joseph form, then the reset $q \leftarrow \exp(\hat\varepsilon)\otimes q$.
 
