@@ -214,7 +214,9 @@ def build_system(log: ImuLog, seg: Segmentation, cfg: CrossProductConfig, refs, 
     margin = seg.config.margin
     gyro_noise, ref_noise = noise_levels(log, refs, seg.rests, margin)
     # floors keep noiseless simulations solvable without changing noisy weighting
-    sig_w = max(gyro_noise * M_scale, 1e-12)
+    # relative floor: with a noiseless gyro and a noisy reference an absolute floor made the bias rows
+    # ~1e14 times heavier than the rotations, and the rank test refused a well-determined problem
+    sig_w = max(gyro_noise * M_scale, 1e-4 * max(ref_noise.values(), default=0.0), 1e-12)
     rows, ys, sig = [], [], []
     t = log.t
     for name, r in refs.items():

@@ -90,7 +90,7 @@ def calibrate(log: ImuLog, config: CrossProductConfig | None = None, segmentatio
         theta0 = np.concatenate([M0.ravel(), -M0 @ all_rest.mean(axis=0)])
 
     # weights: end-point noise of each reference, and the gyro noise (rad/s) for the bias equations
-    sig_w = max(gyro_noise / cfg.nominal_scale, 1e-12)
+    sig_w = max(gyro_noise / cfg.nominal_scale, 1e-4 * max(ref_noise.values(), default=0.0), 1e-12)  # as CP
 
     def residuals(theta):
         M, c = theta[:9].reshape(3, 3), theta[9:]

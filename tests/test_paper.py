@@ -114,3 +114,12 @@ def test_sim_paper_writes_tables_and_figures(tmp_path):
     assert "| 90 | CP, paper form | 2 | 0 |" in md
     png = (tmp_path / "fig4_matrix_error.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10000
+
+
+def test_noiseless_gyro_with_noisy_reference_is_answered_not_refused():
+    # regression: the bias equations' weight had an absolute floor (1e-12 rad/s), so with a noiseless gyro
+    # they outweighed the rotations by ~1e14 and the rank test refused ("rank 6 of 12") a determined problem
+    out = mc.run_sample(mc.BASE.with_(gyro_noise=0.0, acc_noise_mg=5.0), 0, methods=("cp-rest", "fong-rest"))
+    for name, r in out.items():
+        assert "refused" not in r, (name, r.get("refused"))
+        assert r["e_D"] < 0.3e-2 and r["e_b"] < 1e-6, (name, r)
