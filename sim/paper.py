@@ -221,6 +221,8 @@ def write_outputs(results, walls, args, out):
         "equations, ordinary least squares; 'rest windows': rest means as end points, rest bias equations, "
         "weighted.",
         "",
+        getattr(args, "rerun_note", ""),
+        "",
         "Wall time per experiment: " + ", ".join(f"{k} {v:.0f} s" for k, v in walls.items())
         + " (a scenario shared by two experiments is counted where it first ran).",
         "",
@@ -259,6 +261,8 @@ def main(argv=None):
     p.add_argument("--ci", action="store_true",
                    help="the reduced CI size: 20 / 10 / 5 cross-product samples (Table 1 / Table 2 / figures), "
                         "Fong on 1 sample per table point and none in the figures")
+    p.add_argument("--reuse", metavar="PICKLE",
+                   help="the .paper_results.pickle of an earlier run: keep its results, run only --only again")
     p.add_argument("--out", default="paper-results", metavar="DIR", help="folder for the tables and figures")
     args = p.parse_args(argv)
     args.argv = argv
@@ -266,8 +270,23 @@ def main(argv=None):
         args.samples, args.table2_samples, args.sweep_samples = 20, 10, 5
         args.fong_samples, args.fong_sweep_samples = 1, 0
     t0 = time.perf_counter()
+    previous = None
+    if args.reuse:
+        with open(args.reuse, "rb") as fh:
+            previous = pickle.load(fh)
+        if not args.only:
+            p.error("--reuse needs --only: the experiments to run again")
     results, walls = run_all(args.samples, args.table2_samples, args.sweep_samples, args.fong_samples,
                              args.fong_sweep_samples, args.seed, args.workers, args.only)
+    if previous is not None:
+        old_results, old_walls, old_args = previous
+        results = {k: results.get(k, v) for k, v in old_results.items()} | results
+        walls = {**old_walls, **walls}
+        args.rerun_note = (f"Experiments {', '.join(args.only)} re-run with `{' '.join(argv)}`; the others are from "
+                           f"`python -m sim.paper {' '.join(old_args.argv)}`.")
+        for key in ("samples", "table2_samples", "fong_samples"):
+            setattr(args, key, getattr(old_args, key))
+        args.argv = old_args.argv
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, ".paper_results.pickle"), "wb") as fh:  # rewrite the outputs without a rerun
         pickle.dump((results, walls, args), fh)
