@@ -3,8 +3,8 @@ quaternion stays normalised, and the batch runner's memory is stated.
 
 A simulated manoeuvring flight (:func:`sim.flight.simulate_flight`, 100 Hz, 9-axis, linear-acceleration
 bursts 10 % of the time) of ``--minutes`` minutes is filtered by :meth:`estimator.GyroCalEKF.run` (the fast
-block runner).  After every update interval (every ``update_every`` samples, where the runner records the
-state) the 15x15 covariance ``P`` is checked: all entries finite; ``max|P - P^T| <= 1e-12 max|P|``; a Cholesky
+block runner), fed one update interval (``update_every`` samples) at a time so that after every interval
+the 15x15 covariance ``P`` is checked: all entries finite; ``max|P - P^T| <= 1e-12 max|P|``; a Cholesky
 factorisation exists (positive definite) and the smallest eigenvalue is > 0.  Every per-sample quaternion
 must have ``| |q| - 1 | < 1e-12``.  The attitude error against the truth and the final calibration error are
 printed.
@@ -32,33 +32,15 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
 
 
 class CovarianceWatch:
-    """Wraps ``estimator.runner._record_state`` (called at every closed update interval) to check ``P``.
-
-    Use as a context manager; ``checks`` counts the updates checked, ``worst_asym`` the largest relative
-    asymmetry, ``min_eig`` the smallest eigenvalue seen; a failed check raises AssertionError at once.
-    """
+    """Checks of the 15x15 covariance ``P``: :meth:`check` raises AssertionError (or LinAlgError) at once when
+    ``P`` is not finite, not symmetric (``max|P - P^T| > 1e-12 max|P|``) or not positive definite (no
+    Cholesky factor, smallest eigenvalue <= 0).  ``checks`` counts the checks, ``worst_asym`` is the largest
+    relative asymmetry and ``min_eig`` the smallest eigenvalue seen."""
 
     def __init__(self):
         self.checks = 0
         self.worst_asym = 0.0
         self.min_eig = np.inf
-
-    def __enter__(self):
-        from estimator import runner
-
-        self._runner = runner
-        self._orig = runner._record_state
-
-        def record(res, k, ekf, _orig=self._orig):
-            self.check(ekf.P, k)
-            return _orig(res, k, ekf)
-
-        runner._record_state = record
-        return self
-
-    def __exit__(self, *exc):
-        self._runner._record_state = self._orig
-        return False
 
     def check(self, P, k):
         if not np.all(np.isfinite(P)):
@@ -74,6 +56,18 @@ class CovarianceWatch:
         self.checks += 1
         self.worst_asym = max(self.worst_asym, asym)
         self.min_eig = min(self.min_eig, e)
+
+
+def run_watched(ekf, log, watch):
+    """Filter ``log`` through the public batch runner one update interval (``ekf.update_every`` samples) at a
+    time -- the filter continues from its state -- and check ``ekf.P`` after each piece.  Returns the
+    concatenated per-sample arrays of :class:`estimator.EKFResult`."""
+    ue = ekf.update_every
+    parts = []
+    for i in range(0, len(log), ue):
+        parts.append(ekf.run(log.slice(i, i + ue)))
+        watch.check(ekf.P, min(i + ue, len(log)) - 1)
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def flight(minutes, seed=5):
@@ -95,14 +89,15 @@ def make_filter(log):
 
 
 def long_run(log):
-    """Filter ``log`` with the covariance watch; returns (result, filter, watch, seconds)."""
+    """Filter ``log`` checking the covariance after every update interval (:func:`run_watched`); returns
+    (result, filter, watch, seconds)."""
     from initcal import quaternion as qt
 
     ekf = make_filter(log)
-    with CovarianceWatch() as watch:
-        t0 = time.perf_counter()
-        res = ekf.run(log)
-        elapsed = time.perf_counter() - t0
+    watch = CovarianceWatch()
+    t0 = time.perf_counter()
+    res = run_watched(ekf, log, watch)
+    elapsed = time.perf_counter() - t0
     dev = np.abs(np.linalg.norm(res["quat"], axis=1) - 1.0)
     if dev.max() >= 1e-12:
         raise AssertionError(f"quaternion not normalised: max | |q| - 1 | = {dev.max():.2e}")
@@ -142,8 +137,8 @@ def main(argv=None):
     err = res["attitude_error_deg"]
     truth = log.meta["true_calibration"]
     cal = ekf.calibration
-    print(f"EKF run {elapsed:.1f} s ({len(log) / elapsed / 1e3:.0f} k samples/s); covariance checked at "
-          f"{watch.checks} updates: finite, symmetric (worst relative asymmetry {watch.worst_asym:.1e}), positive "
+    print(f"EKF run, one update interval at a time, {elapsed:.1f} s; covariance checked after each of the "
+          f"{watch.checks} intervals: finite, symmetric (worst relative asymmetry {watch.worst_asym:.1e}), positive "
           f"definite (smallest eigenvalue {watch.min_eig:.2e}); quaternion norm within 1e-12 at all samples")
     print(f"attitude error vs truth: median {np.median(err):.3f} deg, 99th percentile {np.percentile(err, 99):.3f}, "
           f"max {err.max():.3f}; after the first minute max {err[6000:].max():.3f} deg")

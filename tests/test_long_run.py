@@ -24,8 +24,9 @@ def bench():
 def test_long_run_covariance_and_quaternion(bench):
     log = bench.flight(MINUTES)
     res, ekf, watch, _ = bench.long_run(log)
-    assert watch.checks == res["update"].sum() + 1  # every closed interval, plus the initial state
-    assert watch.checks >= MINUTES * 60 * 100 / ekf.update_every - 1
+    assert len(res["quat"]) == len(log)
+    assert watch.checks == -(-len(log) // ekf.update_every)  # after every update interval
+    assert res["update"].sum() >= len(log) // ekf.update_every - 1
     assert watch.min_eig > 0 and watch.worst_asym <= 1e-12
     err = res["attitude_error_deg"]
     assert np.median(err) < 0.2 and err[6000:].max() < 1.5
