@@ -4,8 +4,8 @@ the cost of one ``GyroCalEKF.step`` call (the pure-Python per-sample reference p
 
     python bench/ekf_speed.py [--minutes 60] [--skip-ahrs]
 
-Microseconds per sample are wall-clock on this machine (``time.perf_counter``), best of ``--repeat`` runs for
-the fast runner; the machine's other load is not controlled, so compare the ratios of one run.
+Microseconds per sample are CPU time of this process (``time.process_time``; the machine is shared and its
+wall clock is not), best of ``--repeat`` runs; compare the ratios of one run.
 """
 from __future__ import annotations
 
@@ -32,19 +32,19 @@ def main(argv=None):
     from estimator import GyroCalEKF
     from sim.flight import FlightConfig, simulate_flight
 
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     log = simulate_flight(FlightConfig(duration=60.0 * a.minutes), rng=1)
     n = len(log)
-    print(f"simulated a {a.minutes:.0f}-min manoeuvring flight at 100 Hz: {n} samples ({time.perf_counter() - t0:.1f} s)")
+    print(f"simulated a {a.minutes:.0f}-min manoeuvring flight at 100 Hz: {n} samples ({time.process_time() - t0:.1f} s)")
     rows = []
 
     for rate in (20.0, 10.0, 5.0):
         best = np.inf
         for _ in range(a.repeat if rate == 20.0 else 1):
             ekf = GyroCalEKF(None, rate=100.0, update_rate=rate, mag_ref=sim.FIELD_NED)
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             ekf.run(log)
-            best = min(best, time.perf_counter() - t0)
+            best = min(best, time.process_time() - t0)
         rows.append((f"GyroCalEKF.run (15 states, fast core, updates {rate:g} Hz)", best / n * 1e6))
 
     import vqf
@@ -54,24 +54,24 @@ def main(argv=None):
     mag = np.ascontiguousarray(log.mag)
     best = np.inf
     for _ in range(a.repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         vqf.VQF(0.01).updateBatch(gyr, acc, mag)
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     rows.append(("VQF.updateBatch (9D, C++)", best / n * 1e6))
 
     if not a.skip_ahrs:
         from ahrs.filters import EKF
 
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         EKF(gyr=gyr, acc=acc, mag=mag, frequency=100.0, frame="NED")
-        rows.append(("ahrs.filters.EKF (4 states, pure Python, with mag)", (time.perf_counter() - t0) / n * 1e6))
+        rows.append(("ahrs.filters.EKF (4 states, pure Python, with mag)", (time.process_time() - t0) / n * 1e6))
 
     ekf = GyroCalEKF(None, rate=100.0, mag_ref=sim.FIELD_NED)
     m = min(n, 20000)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for k in range(m):
         ekf.step(log.gyro[k], log.acc[k], log.mag[k])
-    rows.append(("GyroCalEKF.step (reference path, per call, updates 20 Hz)", (time.perf_counter() - t0) / m * 1e6))
+    rows.append(("GyroCalEKF.step (reference path, per call, updates 10 Hz)", (time.process_time() - t0) / m * 1e6))
 
     ref = dict(rows)
     ahrs_us = ref.get("ahrs.filters.EKF (4 states, pure Python, with mag)")

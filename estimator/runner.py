@@ -139,16 +139,16 @@ def run_reference(ekf, t, gyro, acc, mag=None) -> EKFResult:
 _EMA_CACHE = {}
 
 
-def _smooth(w, dt, ekf, uniform=False):
+def _smooth(w, dt, ekf, d_uniform=None):
     """The exponential smoothing ``ws_k = ws_{k-1} + a_k (w_k - ws_{k-1})``, ``a_k = min(1, dt_k / tau)``,
-    over a block (updates ``ekf.w_smooth``); uniform steps use a cached (n, n) weight matrix."""
+    over a block (updates ``ekf.w_smooth``); a uniform step ``d_uniform`` (s) uses a cached (n, n) weight
+    matrix."""
     tau = ekf.options.jacobian_tau
     n = len(w)
-    d0 = float(dt[0])
-    if n > 1 and (uniform or np.all(dt == d0)):
-        key = (n, d0, tau)
+    if n > 1 and d_uniform is not None:
+        key = (n, d_uniform, tau)
         if key not in _EMA_CACHE:
-            a = min(1.0, d0 / tau)
+            a = min(1.0, d_uniform / tau)
             k = np.arange(n)
             L = np.where(k[:, None] >= k[None, :], a * (1 - a) ** np.abs(k[:, None] - k[None, :]), 0.0)
             _EMA_CACHE[key] = (L, (1 - a) ** (k + 1))
@@ -287,7 +287,9 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
     wts = np.empty((ue, 8))  # per-sample weights of the block sums (see below)
     AM = np.concatenate([acc_z, mag_z if use_mag else np.zeros_like(acc_z)], axis=1)  # (N, 6)
     diag_acc, diag_mag = np.array([0, 7, 14]), np.array([3, 10, 17])
-    uniform = N > 2 and bool(np.all(dts[1:] == dts[1]))
+    # uniform steps (to 1e-9 relative: k / rate time stamps differ in the last bits) take the cached paths
+    uniform = N > 2 and bool(np.allclose(dts[1:], dts[1], rtol=1e-9, atol=0.0))
+    d_uniform = float(np.mean(dts[1:])) if uniform else None
     shrink = ekf.options.jacobian_shrink > 0
     i = start
     while i < N:
@@ -313,7 +315,7 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
         # sum_k dt_k B_k = sum_j G_j tau_j (tau_j = time elapsed in the block before step j), the cross noise term.
         wt = wts[:n]
         if shrink:
-            ws = _smooth(w, dt, ekf, uniform)
+            ws = _smooth(w, dt, ekf, d_uniform)
             r2 = ws * ws
             kk = (ekf.options.jacobian_shrink**2 * noise.gyro_noise**2 * float((M * M).sum()) / 3.0)
             vj = v * (r2 / (r2 + (kk / dt)[:, None]))
@@ -338,7 +340,7 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
         RM = Rm[:-1].reshape(n, 3, 3) @ M
         if uniform:
             Ac = RM.transpose(1, 0, 2).reshape(3, 3 * n)
-            Qaa = (qg2 * float(dt[0])) * (Ac @ Ac.T)
+            Qaa = (qg2 * d_uniform) * (Ac @ Ac.T)
         else:
             Ac = (RM * np.sqrt(dt)[:, None, None]).transpose(1, 0, 2).reshape(3, 3 * n)
             Qaa = qg2 * (Ac @ Ac.T)
