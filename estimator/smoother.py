@@ -565,6 +565,15 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
         # continue the previous window: rotate the initial trajectory onto its last attitude
         qbar = qt.normalize(qt.multiply(qt.multiply(q0_prior, qt.conjugate(qbar[0])), qbar))
     has_mag = log.has_mag
+    mag_ok = None
+    if has_mag:
+        # the EKF's norm gate on the magnetometer samples (|m| against the reference field's magnitude)
+        m_norm = np.linalg.norm(log.mag, axis=1)
+        mref = float(np.linalg.norm(field_ned)) if field_ned is not None else float(np.median(m_norm))
+        mag_ok = np.abs(m_norm - mref) < cfg.mag_gate_rel * mref
+        if not mag_ok.any():
+            # no sample has the field's magnitude (wrong unit or reference, or a disturbed log): no magnetometer
+            has_mag, mag_ok = False, None
     field_fixed = field_ned is not None or not has_mag
     # heading gauge: with an estimated field in the first window, north is magnetic north over the whole window
     # (the field's east component held at 0); without a magnetometer, the first knot's heading is held
@@ -575,13 +584,9 @@ def _solve_window(log, theta_prior, info_prior, q0_prior, cfg, q_init, knots, st
     solver, res_fun, gn_fun = _build(K, seg, max_iter, tol,
                                      "cauchy" if cfg.robust_loss == "none" else cfg.robust_loss)
     stats = {"iterations": 0, "outer": 0, "status": None, "n_knots": K, "bias_segments": S, "ipopt_time": 0.0}
-    # the EKF's norm gates on the samples (|a| against g, |m| against the reference field's magnitude)
+    # the EKF's norm gate on the accelerometer samples (|a| against g)
     acc_ok = np.abs(np.linalg.norm(log.acc, axis=1) - cfg.gravity) < cfg.acc_gate
-    mag_ok = None
-    if has_mag:
-        m_norm = np.linalg.norm(log.mag, axis=1)
-        mref = float(np.linalg.norm(field_ned)) if field_ned is not None else float(np.median(m_norm))
-        mag_ok = np.abs(m_norm - mref) < cfg.mag_gate_rel * mref
+    stats["mag_used"] = bool(has_mag)
     # robust pass first (lam = 1); with robust_refit, its chi-square outliers are then dropped and the
     # inliers refitted by plain least squares (lam = 0) in the following relinearisations
     lam = 0.0 if cfg.robust_loss == "none" else 1.0

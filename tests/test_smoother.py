@@ -302,3 +302,17 @@ def test_gyro_in_degrees_per_second_gives_the_same_answer(flight):
     assert np.all(np.abs(z) < 0.05), z
     np.testing.assert_allclose(res_deg.calibration.std / k, res.calibration.std, rtol=0.01)
     assert res_deg.calibration.unit == "deg/s"
+
+
+def test_magnetometer_that_never_matches_the_field_is_not_used():
+    log, truth = _flight(7, duration=30.0)
+    res = smooth(log, PRIOR, NoiseConfig(), mag_field_ned=10 * FIELD_NED)  # e.g. a reference in the wrong unit
+    assert res.stats["windows"][0]["mag_used"] is False
+    assert res.mag_field_ned is None and res.residuals["mag"] is None
+    import dataclasses
+
+    res_nomag = smooth(dataclasses.replace(log, mag=None), PRIOR, NoiseConfig())
+    z = (res.calibration.vector - res_nomag.calibration.vector) / res_nomag.calibration.std
+    assert np.all(np.abs(z) < 1e-3), z
+    err = res.calibration.vector - truth.vector
+    assert err @ np.linalg.solve(res.covariance, err) < chi2.ppf(0.999, 12)
