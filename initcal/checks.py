@@ -111,8 +111,9 @@ def check_gyro_unit(log: ImuLog, given="rad/s"):
     """Raise :class:`InputError` if a gyro stored in rad/s was almost surely in another unit.
 
     ``given`` is the unit the user declared for the file's gyro columns (``"rad/s"`` or ``"deg/s"``); the log
-    itself is in rad/s either way.  Logs in raw counts are not checked (their scale is unknown).  Two tests:
-    a rate above :data:`MAX_PLAUSIBLE_RATE` (rad/s, 99.5th percentile of |raw|), and the ratio of the gyro
+    itself is in rad/s either way.  Logs in raw counts are not checked (their scale is unknown).  Three tests:
+    a rate above :data:`MAX_PLAUSIBLE_RATE` even in the quietest tenth of the samples (raw counts read as
+    rad/s), a rate above it at the 99.5th percentile of |raw| (deg/s read as rad/s), and the ratio of the gyro
     rate to the turn rate of the gravity direction (:func:`_gravity_turn_ratio`): above 15 means deg/s read as
     rad/s, below 0.2 means rad/s read as deg/s.
     """
@@ -122,6 +123,13 @@ def check_gyro_unit(log: ImuLog, given="rad/s"):
     other = "deg/s" if given == "rad/s" else "rad/s"
     speed = np.linalg.norm(log.gyro, axis=1)
     peak = float(np.percentile(speed, 99.5)) if len(speed) else 0.0
+    quiet = float(np.percentile(speed, 10)) if len(speed) else 0.0
+    if quiet > MAX_PLAUSIBLE_RATE and given == "rad/s":
+        raise InputError(
+            f"{src}: the gyro reads {quiet:.4g} 'rad/s' even in its quietest tenth of the samples (10th "
+            f"percentile of |rate|), far beyond any MEMS gyro's range even in deg/s: these look like raw ADC "
+            "counts; pass --gyro-unit counts (and --nominal-scale, the rough counts per rad/s)"
+        )
     if peak > MAX_PLAUSIBLE_RATE:
         i = int(np.argmax(speed >= peak))
         shown = f"{peak:.1f} rad/s" if given == "rad/s" else f"{peak / _DEG:.0f} deg/s"

@@ -172,6 +172,12 @@ CATALOGUE = [
          lambda g, L: _session(sim.paper_protocol(n_rotations=24, duration=12.0), _degrees(TRUTH), noise=0.3), 2,
          [r"the gyro rate is 5\d times the rate at which the accelerometer's gravity direction turns",
           r"almost surely in deg/s, not rad/s; pass --gyro-unit deg/s$"]),
+    Case("counts_as_rad", "raw 16-bit counts read as rad/s",
+         lambda g, L: _session(sim.paper_protocol(n_rotations=24),
+                               GyroCalibration(4767.0 * TRUTH.matrix, np.array([32768.0, 32466.0, 32485.0])),
+                               noise=3.0), 2,
+         [r"the gyro reads \d\.\d{3}e\+04 'rad/s' even in its quietest tenth of the samples",
+          r"these look like raw ADC counts; pass --gyro-unit counts \(and --nominal-scale"]),
     Case("rad_as_deg", "gyro in rad/s read as deg/s (--gyro-unit deg/s)", lambda g, L: g, 2,
          [r"the gyro rate is only 0\.01\d times the rate at which", r"almost surely in rad/s, not deg/s; "
           r"pass --gyro-unit rad/s$"], ("--gyro-unit", "deg/s")),
@@ -363,3 +369,16 @@ def test_subprocess_prints_no_traceback(name, good, good_lines, tmp_path):
         assert re.search(pat, proc.stderr.strip(), re.M), proc.stderr
     assert not out.exists()
 
+
+
+def test_counts_gyro_calibrates_once_the_unit_is_given(tmp_path, capsys):
+    """The counts refusal names --gyro-unit counts and --nominal-scale; with them the file calibrates."""
+    counts = GyroCalibration(4767.0 * TRUTH.matrix, np.array([32768.0, 32466.0, 32485.0]))
+    src = tmp_path / "counts.csv"
+    write_csv(_session(sim.paper_protocol(n_rotations=24), counts, noise=3.0), src)
+    out = tmp_path / "cal.json"
+    rc, _, stderr = _run(capsys, src, "--out", out, "--gyro-unit", "counts", "--nominal-scale", "4767", "--quiet")
+    assert rc == 0, stderr
+    cal = GyroCalibration.from_json(out.read_text())
+    assert np.abs(cal.matrix - counts.matrix).max() / 4767.0 < 2e-3
+    assert np.abs(cal.bias - counts.bias).max() < 2.0  # counts
