@@ -382,3 +382,19 @@ def test_counts_gyro_calibrates_once_the_unit_is_given(tmp_path, capsys):
     cal = GyroCalibration.from_json(out.read_text())
     assert np.abs(cal.matrix - counts.matrix).max() / 4767.0 < 2e-3
     assert np.abs(cal.bias - counts.bias).max() < 2.0  # counts
+
+
+def test_installed_console_script_prints_no_traceback(tmp_path):
+    """The same through the installed ``gyrocal`` entry point (skipped when it is not on PATH)."""
+    import shutil
+
+    exe = shutil.which("gyrocal")
+    if exe is None:
+        pytest.skip("the gyrocal console script is not installed")
+    src = tmp_path / "empty.csv"
+    src.write_text("")
+    proc = subprocess.run([exe, "calibrate", str(src), "--out", str(tmp_path / "cal.json")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr == f"gyrocal: error: {src}: the file is empty\n"
+    assert not (tmp_path / "cal.json").exists()
