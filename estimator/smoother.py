@@ -766,7 +766,8 @@ def smooth_after_ekf(log, start, noise, ekf_quat, ekf_calibration, mag_field_ned
 def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig | None = None, *,
            attitude_init="ekf", linearize_about=None, mag_field_ned=None, knot_interval=0.1, max_window=600.0,
            max_iter=200, tol=1e-8, max_outer=6, init_tau=1.0, bias_segment=10.0):
-    """Batch MAP estimate of the attitude trajectory and of a constant gyro calibration (D, b) over ``log``.
+    """Batch MAP estimate of the attitude trajectory, the gyro matrix D and the bias b (constant, or slowly
+    varying when ``config.bias_rw`` > 0) over ``log``.
 
     Parameters
     ----------

@@ -181,8 +181,10 @@ def test_refine_command_with_smoother(tmp_path, capsys, monkeypatch):
     args = ["refine", str(tmp_path / "flight.csv"), "--init", str(tmp_path / "init.json"), "--mag-ref", ref,
             "--mag-noise", "0.5", "--quiet"]
     assert main(args + ["--out", str(tmp_path / "ekf.json")]) == 0
-    assert main(args + ["--out", str(tmp_path / "sm.json"), "--smoother",
-                        "--attitude-out", str(tmp_path / "att.csv")]) == 0
+    capsys.readouterr()
+    assert main([a for a in args if a != "--quiet"] + ["--out", str(tmp_path / "sm.json"), "--smoother",
+                                                       "--attitude-out", str(tmp_path / "att.csv")]) == 0
+    assert "smoother: 401 knots" in capsys.readouterr().out
     ekf = GyroCalibration.load(tmp_path / "ekf.json")
     sm = GyroCalibration.load(tmp_path / "sm.json")
     assert ekf.method == "ekf" and sm.method == "smoother"

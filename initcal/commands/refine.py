@@ -119,8 +119,12 @@ def run(args):
 
         sm = smooth_after_ekf(log, GyroCalEKF(init, noise).calibration, noise, res["quat"], cal, mag_field_ned=mag_ref,
                               use_mag=mag is not None, knot_interval=args.knot_interval)
-        cal, res = sm.calibration, {**res, "quat": sm.quat}
+        ekf_cal, cal, res = cal, sm.calibration, {**res, "quat": sm.quat}
+        cal.diagnostics = {**ekf_cal.diagnostics, **cal.diagnostics}  # the EKF's counts, then the smoother's
         cal.unit = init.unit if init is not None else unit
+        if not args.quiet:
+            print(f"smoother: {sm.stats['n_knots']} knots, {sm.stats['iterations']} IPOPT iterations, "
+                  f"{sm.stats['outer']} relinearisations, {sm.stats['time']:.1f} s, status {sm.stats['status']}")
     write_text(args.out, cal.to_json(source={"log": os.path.abspath(args.log), "samples": len(log)}))
     if args.attitude_out:
         q = res["quat"]
