@@ -1,6 +1,8 @@
 r"""Batch runners of :class:`estimator.ekf.GyroCalEKF` over a whole log, and their result.
 
-Two paths compute the same numbers (tested to agree to rounding):
+Two paths compute the same filter (``tests/test_ekf.py`` checks them against each other, with uniform and
+jittered time stamps, every magnetometer mode: attitude to 1e-8, D to 1e-8, b to 1e-9, standard deviations
+to 1e-6 relative, identical gating decisions):
 
 * :func:`run_reference` calls :meth:`GyroCalEKF.step` per sample: 15x15 matrices, filterpy style.
 * :func:`run_fast` processes one update interval (``n = update_every`` samples) at a time.  Within an
@@ -13,9 +15,15 @@ Two paths compute the same numbers (tested to agree to rounding):
       Q_n = sum_k Phi_{k+1:n} Q_k Phi_{k+1:n}^T,    Phi_{k+1:n} = [[I, B_k], [0, I]],  B_k = S - sum_{j<=k} G_j
           = [[sum Qa_k + B_k Qp_k B_k^T,  sum B_k Qp_k], [sum Qp_k B_k^T,  sum Qp_k]]
 
-  so ``P_n = Phi P_0 Phi^T + Q_n`` costs a handful of 3x12 products.  The measurement updates touch only the
+  The sums are weighted sums over the block, ``S`` from ``sum_k dt_k R_{k-1} (x) omega_k`` (one (9, n) @ (n, 8)
+  product) and ``sum_k dt_k B_k = sum_j G_j tau_j`` (tau_j the time elapsed in the block before step j) from the
+  same product; the term ``sum B_k Qp_k B_k^T`` (the D/b random walk seen through the rest of the block, ~1e-15
+  rad^2 per step, 1e-9 of the attitude variance) is left out, the one difference from the reference path.
+  So ``P_n = Phi P_0 Phi^T + Q_n`` costs a handful of 3x12 products.  The measurement updates touch only the
   attitude columns of H (``H = [Ha, 0]``), so ``P H^T = P[:, :3] Ha^T`` and the Joseph form is applied in its
-  expanded form ``P - K H P - (K H P)^T + K S K^T`` (valid for any gain).
+  expanded form ``P - K H P - (K H P)^T + K S K^T`` (valid for any gain); a stacked accelerometer +
+  magnetometer measurement is applied as two sequential 3-row updates (exactly the joint one).  Uniform time
+  stamps (to 1e-9 relative) use cached weights for the rate smoothing of :func:`estimator.ekf.jacobian_weight`.
 
 The result (:class:`EKFResult`) holds, per sample: the attitude after that sample, D and b, their 1-sigma
 (posterior of the most recent update), the innovations and NIS of the update that closed on that sample (NaN
