@@ -56,6 +56,11 @@ def main(argv=None):
     except UnobservableError as exc:
         print(f"gyrocal: cannot calibrate: {exc}", file=sys.stderr)
         return 3
+    except OSError as exc:  # writing an output failed (disk full, permissions): no traceback, exit 1
+        where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
+        print(f"gyrocal: error: cannot write{where}: {exc.strerror or exc}; an existing output was left as it was",
+              file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("gyrocal: interrupted; nothing was written", file=sys.stderr)
         return 130

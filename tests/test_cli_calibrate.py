@@ -91,3 +91,24 @@ def test_calibrate_real_xsens_fixture_calibrates_the_accelerometer_first(tmp_pat
     print("gyro scale vs datasheet (%):", np.round(100 * rel, 3))
     assert np.all(np.abs(rel) < 0.01)
     assert "accelerometer" in data
+
+
+def test_unwritable_output_is_a_clear_error_not_a_traceback(tmp_path, truth, capsys):
+    import os
+
+    _, log = noisy_session(truth)
+    path = tmp_path / "session.csv"
+    write_csv(log, path)
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    os.chmod(locked, 0o500)
+    try:
+        if os.access(locked, os.W_OK):  # root ignores permissions: use a path under a file instead
+            out = path / "CAL.json"
+        else:
+            out = locked / "CAL.json"
+        assert main(["calibrate", str(path), "--out", str(out), "--quiet"]) == 1
+        err = capsys.readouterr().err
+        assert err.startswith("gyrocal: error: cannot write") and "Traceback" not in err
+    finally:
+        os.chmod(locked, 0o700)
