@@ -27,7 +27,8 @@ Model (frames: world = NED, body = sensor; quaternions body->NED, scalar first; 
 * **Accelerometer** (gravity direction) and **magnetometer** (field in NED) at each knot: the samples of the
   knot's window (those nearer to it than to its neighbours) that pass the EKF's norm gates (``acc_gate``,
   ``mag_gate_rel``) are rotated into the knot's body frame with the nominal sub-knot attitude and averaged;
-  residuals ``(abar_k - R_k^T (0, 0, -g)) / sqrt(acc_noise^2 / n_k + acc_motion^2)`` and
+  residuals (the full specific-force vector, as the EKF's update; ``NoiseConfig.gravity`` should be the
+  accelerometer's |a| at rest) ``(abar_k - R_k^T (0, 0, -g)) / sqrt(acc_noise^2 / n_k + acc_motion^2)`` and
   ``(mbar_k - R_k^T m_ned) / sqrt(mag_noise^2 / n_k + mag_disturbance^2)`` (the EKF's measurement noise).
   Robust loss: the first solve uses ``rho(s) = c^2 log(1 + s/c^2)`` (Cauchy, ``NoiseConfig.robust_loss``,
   ``c = acc_robust`` / ``mag_robust`` standard deviations; "huber" for pseudo-Huber), which switches off linear
@@ -765,7 +766,7 @@ def smooth_after_ekf(log, start, noise, ekf_quat, ekf_calibration, mag_field_ned
 
 def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig | None = None, *,
            attitude_init="ekf", linearize_about=None, mag_field_ned=None, knot_interval=0.1, max_window=600.0,
-           max_iter=200, tol=1e-8, max_outer=6, init_tau=1.0, bias_segment=10.0):
+           max_iter=200, tol=1e-8, max_outer=12, init_tau=1.0, bias_segment=10.0):
     """Batch MAP estimate of the attitude trajectory, the gyro matrix D and the bias b (constant, or slowly
     varying when ``config.bias_rw`` > 0) over ``log``.
 
