@@ -514,10 +514,12 @@ class GyroCalEKF(ExtendedKalmanFilter):
         last = {"acc_y": None, "acc_nis": np.nan, "acc_used": False, "acc_n": self.acc_n,
                 "mag_y": None, "mag_nis": np.nan, "mag_used": False, "mag_n": self.mag_n, "attitude_reset": False}
         parts = []
+        first_SI = None  # S^-1 of the first stacked part at the current P (reused by the fast core)
         Paa = self.P[ATT, ATT]
         if self.acc_n > 0:
             z, y, Ha, R = acc_measurement(self.acc_sum, self.acc_n, self.noise)
-            nis = float(y @ inv_small(Ha @ Paa @ Ha.T + R) @ y)
+            SI_acc = inv_small(Ha @ Paa @ Ha.T + R)
+            nis = float(y @ SI_acc @ y)
             ok = nis < self._chi2_3
             if not ok and self._lost_attitude():
                 z, y, Ha, R = acc_measurement(self.acc_sum, self.acc_n, self.noise)
@@ -531,14 +533,18 @@ class GyroCalEKF(ExtendedKalmanFilter):
             self.n_updates["acc" if ok else "acc_rejected"] += 1
             if ok:
                 parts.append((z, y, Ha, R))
+                first_SI = None if last["attitude_reset"] else SI_acc
         if self.mag_n > 0:
             mode = self.options.mag_mode
             z, y, Ha, R = mag_measurement(self.mag_sum, self.mag_n, self.mag_ref, mode, self.noise)
-            nis = float(y @ inv_small(Ha @ Paa @ Ha.T + R) @ y)
+            SI_mag = inv_small(Ha @ Paa @ Ha.T + R)
+            nis = float(y @ SI_mag @ y)
             ok = nis < (self._chi2_3 if mode == "field" else self._chi2_1)
             last.update(mag_y=y, mag_nis=nis, mag_used=ok)
             self.n_updates["mag" if ok else "mag_rejected"] += 1
             if ok:
+                if not parts:
+                    first_SI = SI_mag
                 parts.append((z, y, Ha, R))
         self.acc_sum = np.zeros(3)
         self.acc_n = 0
@@ -546,6 +552,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self.mag_n = 0
         self.count = 0
         self.last = last
+        self._gate_SI = first_SI
         if not parts:
             return None, last
         if len(parts) == 1:

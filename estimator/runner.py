@@ -238,11 +238,12 @@ def _sparse_update(ekf, z, y, Ha, R):
     cuts = [(0, m)] if m <= 3 else [(0, 3), (3, m)]
     dx = np.zeros(15)
     Ks = []
+    first_SI = getattr(ekf, "_gate_SI", None)  # the gate's S^-1 of the first part: same P, same S
     for lo, hi in cuts:
         H = Ha[lo:hi]
         PHt = P[:, ATT] @ H.T
         S = H @ PHt[ATT] + R[lo:hi, lo:hi]
-        K = PHt @ inv_small(S)
+        K = PHt @ (first_SI if lo == 0 and first_SI is not None else inv_small(S))
         KHP = K @ PHt.T
         P = P - KHP - KHP.T + (K @ S) @ K.T
         dx += K @ (y[lo:hi] - H @ dx[ATT])
@@ -292,7 +293,7 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
         mag_cnt = np.concatenate([[0], np.cumsum(mag_ok)])
     ue = ekf.update_every
     quat = res["quat"]
-    wts = np.empty((ue, 8))  # per-sample weights of the block sums (see below)
+    wts_by_n, tau_cache = {}, {}  # per-sample weights of the block sums (see below), per block size
     AM = np.concatenate([acc_z, mag_z if use_mag else np.zeros_like(acc_z)], axis=1)  # (N, 6)
     diag_acc, diag_mag = np.array([0, 7, 14]), np.array([3, 10, 17])
     # uniform steps (to 1e-9 relative: k / rate time stamps differ in the last bits) take the cached paths
@@ -321,7 +322,9 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
         # transition: S = sum_k G_k with G_k = -[A_k kron(I, w_k^T), A_k], A_k = dt_k R_{k-1} M, from the sums
         # Tw = sum_k dt_k R_{k-1} (x) wJ_k and Tb = sum_k dt_k R_{k-1}; the tau-weighted twins give
         # sum_k dt_k B_k = sum_j G_j tau_j (tau_j = time elapsed in the block before step j), the cross noise term.
-        wt = wts[:n]
+        wt = wts_by_n.get(n) if uniform else None
+        if wt is None:
+            wt = np.empty((n, 8))
         if shrink:
             ws = _smooth(w, dt, ekf, d_uniform)
             r2 = ws * ws
@@ -329,15 +332,22 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
             vj = v * (r2 / (r2 + (kk / dt)[:, None]))
         else:
             vj = v
-        tau = np.cumsum(dt) - dt
+        if uniform and n in tau_cache:
+            tau_c = tau_cache[n]  # columns 6, 7 (dt, dt tau) of wt already hold this block size's values
+        else:
+            tau = np.cumsum(dt) - dt
+            tau_c = tau[:, None]
+            wt[:, 6] = dt
+            wt[:, 7] = dt * tau
+            if uniform:
+                tau_cache[n] = tau_c
+                wts_by_n[n] = wt
         wt[:, 0:3] = vj
-        wt[:, 3] = dt
-        wt[:, 4:7] = vj * tau[:, None]
-        wt[:, 7] = dt * tau
+        wt[:, 3:6] = vj * tau_c
         T = Rm[:-1].T @ wt  # (9, 8): rows (a, l) of R, columns the weights
         # S_D[a, i, j] = -sum_l M[l, i] Tw[a, l, j]: one broadcast matmul for S and its tau twin
-        SD = M.T @ T[:, [0, 1, 2, 4, 5, 6]].reshape(3, 3, 6)  # (3, 3, 6): [a, i, (j | tau j)]
-        Sb = T[:, [3, 7]].reshape(3, 3, 2)
+        SD = M.T @ T[:, :6].reshape(3, 3, 6)  # (3, 3, 6): [a, i, (j | tau j)]
+        Sb = T[:, 6:].reshape(3, 3, 2)
         S = np.empty((3, 12))
         S2 = np.empty((3, 12))
         S[:, :9] = -SD[:, :, :3].reshape(3, 9)
