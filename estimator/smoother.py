@@ -64,7 +64,8 @@ spread linearly over the interval).
 
 Failure: a solve that IPOPT does not finish (``Solve_Succeeded`` / ``Solved_To_Acceptable_Level``) or whose
 relinearisation does not settle raises :class:`SmootherNotConverged`; it carries the solver statistics, never a
-calibration.  Entry point: :func:`smooth`.
+calibration.  Entry point: :func:`smooth`.  Set the environment variable ``SMOOTHER_IPOPT_PRINT=5`` to see
+IPOPT's iterations and timing statistics.
 """
 from __future__ import annotations
 
@@ -119,7 +120,8 @@ class SmootherResult:
     optimum, ``"gyro"`` (K-1, 3), ``"acc"`` (K, 3), ``"mag"`` (K, 3) or None, with the robust weights
     ``"acc_weight"``/``"mag_weight"`` (K,) (1: inlier, -> 0: down-weighted); stats: ``iterations`` (IPOPT,
     summed), ``outer`` (relinearisations), ``time`` (s, wall), ``status`` (IPOPT's last), ``windows`` (list of
-    per-window stats), ``n_knots``; bias_path: ``"t"`` (S,) s and ``"b"`` (S, 3) output unit, the
+    per-window stats, with ``steps``: per relinearisation the IPOPT iterations and the largest change of
+    (D, b) and of the attitude), ``n_knots``; bias_path: ``"t"`` (S,) s and ``"b"`` (S, 3) output unit, the
     piecewise-constant bias segments (one when ``NoiseConfig.bias_rw`` is 0).
     """
 
