@@ -30,6 +30,7 @@ def test_refine_improves_the_calibration_and_writes_the_attitude(session, capsys
         "refine", str(d / "flight.csv"), "--init", str(d / "init.json"), "--out", str(d / "cal2.json"),
         "--attitude-out", str(d / "att.csv"), "--mag-noise", "0.5",
         "--mag-ref", "21,1.5,43",  # sim.FIELD_NED; without it heading is magnetic north (4.1 deg off here)
+        "--acc-motion", "0", "--acc-gate", "0.5", "--mag-disturbance", "0",  # the simulator's noise model
     ])
     assert rc == 0
     out = capsys.readouterr().out

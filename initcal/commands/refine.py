@@ -5,6 +5,9 @@ gyro, accelerometer and (when the log has mx,my,mz) magnetometer, with the gyro'
 online.  CAL2.json has the schema of ``gyrocal calibrate`` (method "ekf", covariance = the filter's final
 12x12 block); ATT.csv has the header ``t,qw,qx,qy,qz`` (body->NED, scalar first, t in s).  Without ``--init``
 the filter starts from D = I, b = 0 (rad/s) with the broad prior 0.05 per entry of D and 0.05 rad/s.
+The defaults of ``--acc-motion``, ``--acc-gate`` and ``--mag-disturbance`` are for real, hand-held or
+flown logs (they were chosen on BROAD trials 02 and 07, see ``bench/broad.py``); the filter's own
+defaults (:class:`estimator.config.NoiseConfig`) match the simulator.
 Exit statuses as ``calibrate``: 2 unusable input, 3 the log constrains nothing (no accelerometer update
 passed its gates).
 """
@@ -34,6 +37,12 @@ def add_arguments(p):
     p.add_argument("--acc-noise", type=float, default=None, help="accelerometer noise std per sample, m/s^2")
     p.add_argument("--mag-noise", type=float, default=None,
                    help="magnetometer noise std per sample (default 1 %% of the median field magnitude)")
+    p.add_argument("--acc-motion", type=float, default=0.3,
+                   help="unmodelled acceleration left in an update, m/s^2 (default 0.3, hand-held; 0 for a simulation)")
+    p.add_argument("--acc-gate", type=float, default=2.0,
+                   help="use accelerometer samples with | |a| - g | below this, m/s^2 (default 2)")
+    p.add_argument("--mag-disturbance", type=float, default=None,
+                   help="unmodelled field error, magnetometer unit (default 3.5 %% of the median field magnitude)")
     p.add_argument("--smoother", action="store_true",
                    help="after the EKF, solve the batch smoother (estimator.smoother) from the EKF's trajectory; "
                         "CAL2.json and ATT.csv then hold the smoother's answer (magnetometer as a 3-D field)")
@@ -87,10 +96,13 @@ def run(args):
         raise InputError(f"{args.log}: the gyro is in counts; give a starting calibration with --init CAL.json")
     mag = log.mag if args.mag != "off" else None
     noise = NoiseConfig()
-    changes = {k: getattr(args, k) for k in ("gyro_noise", "bias_rw", "matrix_rw", "acc_noise", "mag_noise")
+    changes = {k: getattr(args, k) for k in ("gyro_noise", "bias_rw", "matrix_rw", "acc_noise", "mag_noise",
+                                             "acc_motion", "acc_gate", "mag_disturbance")
                if getattr(args, k) is not None}
-    if mag is not None and args.mag_noise is None:
-        changes["mag_noise"] = 0.01 * float(np.median(np.linalg.norm(mag, axis=1)))
+    if mag is not None:
+        field = float(np.median(np.linalg.norm(mag, axis=1)))
+        changes.setdefault("mag_noise", 0.01 * field)
+        changes.setdefault("mag_disturbance", 0.035 * field)
     noise = dataclasses.replace(noise, **changes)
     mag_ref = _parse_ref(args.mag_ref) if args.mag_ref else None
     if args.update_rate <= 0:
