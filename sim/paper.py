@@ -130,7 +130,24 @@ def table_markdown(title, xlabel, rows):
             if r.refused:
                 notes.append(f"- {xlabel} {x:g}, {LABELS[name]}: refused {r.refused} of {r.samples}: "
                              f"\"{_refusal_reason(r.refusal)}\"")
-    return "\n".join(out + ([""] + notes if notes else []) + [""])
+    paired = _paired_notes(xlabel, rows)
+    return "\n".join(out + ([""] + notes if notes else []) + ([""] + paired if paired else []) + [""])
+
+
+def _paired_notes(xlabel, rows):
+    """CP on exactly the samples Fong ran on (the first ones), so that the two compare on the same draws."""
+    out = []
+    for x, res in rows:
+        m = res.methods
+        nf = max((m[f].samples for f in mc.FONG_METHODS if f in m), default=0)
+        if nf == 0 or any(m[k].refused for k in m) or all(m[c].samples <= nf for c in mc.CP_METHODS if c in m):
+            continue
+        parts = []
+        for name in mc.ALL_METHODS:
+            if name in m:
+                parts.append(f"{LABELS[name]} {100 * np.mean(m[name].e_D[:nf]):.3g} / {100 * np.mean(m[name].e_b[:nf]):.3g}")
+        out.append(f"- {xlabel} {x:g}, on the same {nf} samples (mean e_D % / e_b %): " + "; ".join(parts))
+    return out
 
 
 def slope(xs, ys):
@@ -274,16 +291,22 @@ def main(argv=None):
     if args.reuse:
         with open(args.reuse, "rb") as fh:
             previous = pickle.load(fh)
-        if not args.only:
-            p.error("--reuse needs --only: the experiments to run again")
-    results, walls = run_all(args.samples, args.table2_samples, args.sweep_samples, args.fong_samples,
-                             args.fong_sweep_samples, args.seed, args.workers, args.only)
+    if previous is not None and not args.only:  # re-render the earlier run's outputs
+        results, walls = {}, {}
+    else:
+        results, walls = run_all(args.samples, args.table2_samples, args.sweep_samples, args.fong_samples,
+                                 args.fong_sweep_samples, args.seed, args.workers, args.only)
     if previous is not None:
         old_results, old_walls, old_args = previous
         results = {k: results.get(k, v) for k, v in old_results.items()} | results
         walls = {**old_walls, **walls}
-        args.rerun_note = (f"Experiments {', '.join(args.only)} re-run with `{' '.join(argv)}`; the others are from "
-                           f"`python -m sim.paper {' '.join(old_args.argv)}`.")
+        args.rerun_note = getattr(old_args, "rerun_note", "")
+        if args.only:
+            args.rerun_note = (f"Experiments {', '.join(args.only)} re-run with `python -m sim.paper {' '.join(argv)}`;"
+                               f" the others are from `python -m sim.paper {' '.join(old_args.argv)}`.")
+        else:
+            for key in ("sweep_samples", "fong_sweep_samples", "seed", "workers"):
+                setattr(args, key, getattr(old_args, key))
         for key in ("samples", "table2_samples", "fong_samples"):
             setattr(args, key, getattr(old_args, key))
         args.argv = old_args.argv
