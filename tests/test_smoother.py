@@ -179,7 +179,8 @@ def test_refine_command_with_smoother(tmp_path, capsys, monkeypatch):
     (tmp_path / "init.json").write_text(PRIOR.to_json())
     ref = ",".join(str(v) for v in FIELD_NED)
     args = ["refine", str(tmp_path / "flight.csv"), "--init", str(tmp_path / "init.json"), "--mag-ref", ref,
-            "--mag-noise", "0.5", "--quiet"]
+            "--mag-noise", "0.5", "--acc-motion", "0", "--acc-gate", "0.5", "--mag-disturbance", "0",  # the sim's
+            "--quiet"]
     assert main(args + ["--out", str(tmp_path / "ekf.json")]) == 0
     capsys.readouterr()
     assert main([a for a in args if a != "--quiet"] + ["--out", str(tmp_path / "sm.json"), "--smoother",
