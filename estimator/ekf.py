@@ -19,11 +19,13 @@ Prediction over one sample ``k`` (raw gyro ``u_k``, step ``dt_k = t_k - t_{k-1}`
     omega_k = M (u_k - b)
     q_k     = q_{k-1} ⊗ exp(omega_k dt_k)                          (zero-order hold, exact rotation)
     A_k     = dt_k R(q_{k-1}) M
-    F_k     = [[I3, -A_k kron(I3, omega_k^T), -A_k], [0, I12]]     (15x15; since d omega = -M dD omega - M db - M n)
+    F_k     = [[I3, -A_k kron(I3, wJ_k^T), -A_k], [0, I12]]       (15x15; since d omega = -M dD omega_true - M db - M n)
+    wJ_k    = s_k * omega_k  (per axis, s_k -> 1 above the noise level; see EKFOptions.jacobian_shrink)
     Q_k     = blockdiag( gyro_noise^2 / dt_k A_k A_k^T,  matrix_rw^2 dt_k I9,  bias_rw^2 dt_k I3 )
     P_k     = F_k P_{k-1} F_k^T + Q_k
 
-(``gyro_noise``, ``matrix_rw`` and ``bias_rw`` are densities, :class:`estimator.config.NoiseConfig`.)
+(``gyro_noise``, ``matrix_rw`` and ``bias_rw`` are densities, :class:`estimator.config.NoiseConfig`; the exact
+error dynamics carry the true rate, ``d omega = omega_true - omega = -M dD omega_true - M db - M n`` exactly.)
 
 Measurements are pre-averaged over the ``update_every`` samples of an update interval, in the world frame
 through the nominal attitude of each sample: ``f_w = mean_k R(q_k) a_k`` over the accelerometer samples that
