@@ -47,6 +47,9 @@ def add_arguments(p):
                    help="after the EKF, solve the batch smoother (estimator.smoother) from the EKF's trajectory; "
                         "CAL2.json and ATT.csv then hold the smoother's answer (magnetometer as a 3-D field)")
     p.add_argument("--knot-interval", type=float, default=0.1, help="smoother knot spacing, s (default 0.1)")
+    p.add_argument("--plots", metavar="DIR", default=None,
+                   help="write figures to DIR: D and b over time with 3-sigma bands, the attitude next to the "
+                        "log's reference (optical truth, or PX4's own estimate for a ULog), and the log's overview")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     add_log_options(p)
 
@@ -154,5 +157,16 @@ def run(args):
         weak = [n for n, r in zip(PARAMETER_NAMES, shrink) if r > 0.9]
         if weak:
             print("not refined by this log (1-sigma still > 90 % of the start): " + ", ".join(weak))
+        from .report import px4_comparison
+
+        for line in px4_comparison(log, cal):
+            print(line)
         print(f"wrote {args.out}" + (f" and {args.attitude_out}" if args.attitude_out else ""))
+    if args.plots:
+        from .report import write_figures
+
+        figs = write_figures(log, args.plots, cal=cal, ekf=res, cal_label="refined",
+                             which=("overview", "attitude", "ekf_history"))
+        if not args.quiet:
+            print(f"wrote {args.plots}/: " + ", ".join(os.path.basename(f) for f in figs))
     return 0

@@ -1,0 +1,24 @@
+"""`gyrocal refine --plots` on a real PX4 log: the log's PX4 calibration next to ours, and the figures."""
+from pathlib import Path
+
+from initcal.cli import main
+
+ULOG = Path(__file__).parent / "data" / "px4_ulog" / "sample_appended_multiple.ulg"
+
+
+def _is_png(path, min_px=400):
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", path
+    width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    return width >= min_px and height >= min_px * 0.5
+
+
+def test_refine_px4_log_reports_px4_calibration_and_plots_attitude(tmp_path, capsys):
+    out, plots = tmp_path / "CAL2.json", tmp_path / "plots"
+    assert main(["refine", str(ULOG), "--out", str(out), "--plots", str(plots)]) == 0
+    text = capsys.readouterr().out
+    assert "PX4 calibration in the log (CAL_GYRO0_*" in text
+    assert "ours" in text and "misalignment dropped" in text
+    for name in ("attitude.png", "ekf_history.png", "overview.png"):
+        assert _is_png(plots / name), name
+    assert out.exists()
