@@ -100,8 +100,10 @@ def test_calibrate_failing_to_write_keeps_the_existing_output(tmp_path, monkeypa
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(atomic.os, "replace", fail)
-    with pytest.raises(OSError, match="No space left on device"):
-        cli.main(["calibrate", str(src), "--out", str(out), "--quiet"])
+    assert cli.main(["calibrate", str(src), "--out", str(out), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("gyrocal: error: cannot write") and "No space left on device" in err
+    assert "Traceback" not in err
     assert out.read_bytes() == OLD
     assert _temps(tmp_path) == []
     monkeypatch.undo()
