@@ -15,6 +15,9 @@ prior of 0.01 per entry of D and 0.01 rad/s per bias; hand-held settings ``acc_m
 chosen by looking at trials 02 and 07 (a grid over mag mode, acc_motion, mag_disturbance, acc_gate and
 update rate), then applied unchanged to all five.
 
+Also the batch smoother (:func:`estimator.smoother.smooth`, same noise settings and priors, initialised from the
+"EKF D,b" run; "smoother b only" holds D at I) and VQF's offline mode (``vqf.offlineVQF``).
+
     python bench/broad.py [--mag field|heading] [--acc-motion 0.3] [--mag-disturbance 1.5] [--acc-gate 2]
 """
 from __future__ import annotations
@@ -97,12 +100,23 @@ def run_trial(path, mag_mode="field", acc_motion=0.3, update_rate=10.0, mag_dist
             out["cal"] = ekf.calibration
             out["acc_used"] = float(res["acc_used"][res["update"]].mean())
             out["mag_used"] = float(res["mag_used"][res["update"]].mean())
+            ekf_db = (res["quat"], ekf.calibration)
+    from estimator.smoother import smooth  # batch MAP smoother, initialised from the "EKF D,b" run
+    from initcal.imulog import ImuLog
+
+    for name, d_std in (("smoother", 0.01), ("smoother b only", 1e-5)):
+        start = GyroCalibration(np.eye(3), np.zeros(3), np.diag([d_std**2] * 9 + [1e-4] * 3), method="nominal")
+        sm = smooth(ImuLog(t, gyr, acc, mag), start, noise, attitude_init=ekf_db[0], linearize_about=ekf_db[1])
+        q = qt.multiply(Q_ENU_NED, sm.quat)
+        out[name] = errors(q, truth, movement), errors(q, truth, movement, remove_heading=True)
+    q_off = vqf.offlineVQF(gyr, acc, mag, 1.0 / rate)["quat9D"]
+    out["offline VQF"] = errors(q_off, truth, movement), errors(q_off, truth, movement, remove_heading=True)
     q_vqf = vqf.VQF(1.0 / rate).updateBatch(gyr, acc, mag)["quat9D"]
     out["VQF"] = errors(q_vqf, truth, movement), errors(q_vqf, truth, movement, remove_heading=True)
     return out
 
 
-NAMES = ("EKF D,b", "EKF b only", "VQF")
+NAMES = ("EKF D,b", "EKF b only", "smoother", "smoother b only", "VQF", "offline VQF")
 
 
 def main(argv=None):
