@@ -159,7 +159,7 @@ def run(args):
             print("not refined by this log (1-sigma still > 90 % of the start): " + ", ".join(weak))
         from .report import px4_comparison
 
-        for line in px4_comparison(log, cal):
+        for line in px4_comparison(log, cal, "smoother" if args.smoother else "EKF"):
             print(line)
         print(f"wrote {args.out}" + (f" and {args.attitude_out}" if args.attitude_out else ""))
     if args.plots:

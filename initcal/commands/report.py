@@ -271,8 +271,9 @@ def prediction_table(log, seg, cal=None, nominal_scale=1.0, cal_label="--cal"):
     return out
 
 
-def px4_comparison(log, cal=None):
-    """Lines comparing the log's PX4 gyro calibration (CAL_GYROn_*) with ``cal`` (both as PX4 sees them)."""
+def px4_comparison(log, cal=None, label="--cal"):
+    """Lines comparing the log's PX4 gyro calibration (CAL_GYROn_*) with ``cal`` (both as PX4 sees them);
+    ``label`` names ``cal`` in the text."""
     p = log.meta.get("px4_gyro_calibration")
     if not p:
         return []
@@ -285,9 +286,9 @@ def px4_comparison(log, cal=None):
         try:
             ours = to_px4(cal, p["instance"])
         except ValueError as exc:
-            lines.append(f"  ours (--cal): not expressible as PX4 parameters ({exc})")
+            lines.append(f"  ours ({label}): not expressible as PX4 parameters ({exc})")
             return lines
-        lines.append("  ours (--cal)   " + " ".join(f"{v:+.5f}" for v in ours.offset)
+        lines.append(f"  ours ({label})".ljust(17) + " ".join(f"{v:+.5f}" for v in ours.offset)
                      + "   scale " + " ".join(f"{v:.4f}" for v in ours.scale)
                      + "   (on top of PX4's: sensor_combined is already corrected; "
                      + "; ".join(ours.dropped) + ")")
