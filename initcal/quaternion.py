@@ -91,18 +91,18 @@ def normalize(q):
 def integrate(q0, omega, dt):
     """Propagate ``q0`` through body rates ``omega`` (N, 3) rad/s held over steps ``dt`` (N,) or scalar.
 
-    Each step is the exact rotation ``exp(omega dt)`` (zero-order hold); returns (N + 1, 4) including ``q0``.
+    Each step is the exact rotation ``exp(omega dt)`` (zero-order hold); returns (N + 1, 4) including ``q0``,
+    normalised.  The running product is a Hillis-Steele scan: log2(N) vectorised passes of :func:`multiply`
+    instead of N Python-level products (the Hamilton product is associative), ~100x faster on long logs.
     """
     omega = np.asarray(omega, dtype=float)
     dt = np.broadcast_to(np.asarray(dt, dtype=float), (len(omega),))
-    steps = from_rotvec(omega * dt[:, None])
-    out = np.empty((len(omega) + 1, 4))
-    out[0] = q0
-    q = np.asarray(q0, dtype=float)
-    for k in range(len(omega)):
-        q = multiply(q, steps[k])
-        out[k + 1] = q
-    return out / np.linalg.norm(out, axis=1, keepdims=True)
+    x = np.vstack([np.asarray(q0, dtype=float)[None, :], from_rotvec(omega * dt[:, None])])
+    k = 1
+    while k < len(x):
+        x[k:] = multiply(x[:-k], x[k:])
+        k *= 2
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
 
 
 def angle_between(q1, q2):

@@ -150,24 +150,7 @@ def dead_reckon(log, omega, q0, start=0):
     from .. import quaternion as qt
 
     w = 0.5 * (omega[start:-1] + omega[start + 1:])
-    steps = qt.from_rotvec(w * np.diff(log.t[start:])[:, None])
-    return log.t[start:], prefix_product(np.asarray(q0, dtype=float), steps)
-
-
-def prefix_product(q0, steps):
-    """``[q0, q0 ⊗ s1, q0 ⊗ s1 ⊗ s2, ...]`` (N + 1, 4) for unit quaternion steps (N, 4), normalised.
-
-    A Hillis-Steele scan: log2(N) vectorised passes of :func:`initcal.quaternion.multiply` instead of N
-    Python-level products (the Hamilton product is associative), ~100x faster than a loop on long logs.
-    """
-    from .. import quaternion as qt
-
-    x = np.vstack([q0[None, :], steps])
-    k = 1
-    while k < len(x):
-        x[k:] = qt.multiply(x[:-k], x[k:])
-        k *= 2
-    return x / np.linalg.norm(x, axis=1, keepdims=True)
+    return log.t[start:], qt.integrate(q0, w, np.diff(log.t[start:]))
 
 
 def attitude_curves(log, cal=None, nominal_scale=1.0, seg=None, cal_label="--cal"):
