@@ -296,6 +296,8 @@ def calibrate(log: ImuLog, config: CrossProductConfig | None = None, segmentatio
         The log is unusable (no rest, missing magnetometer ...).
     """
     cfg = config or CrossProductConfig()
+    if cfg.motion_reference not in ("measured", "propagated"):
+        raise ValueError(f"unknown motion_reference {cfg.motion_reference!r}; use 'measured' or 'propagated'")
     seg = segmentation or segment(log, cfg.segmentation, nominal_scale=cfg.nominal_scale)
     if not seg.rotations:
         raise UnobservableError(
@@ -312,8 +314,6 @@ def calibrate(log: ImuLog, config: CrossProductConfig | None = None, segmentatio
         M_scale = float(np.mean(np.abs(np.diag(theta[:9].reshape(3, 3))))) or 1.0 / cfg.nominal_scale
         A, y, sigma = build_system(log, seg, cfg, refs, M_scale=M_scale)
         theta, Aw, e = _solve(A, y, sigma, True)
-    if cfg.motion_reference not in ("measured", "propagated"):
-        raise ValueError(f"unknown motion_reference {cfg.motion_reference!r}; use 'measured' or 'propagated'")
     for _ in range(cfg.reference_iterations if cfg.motion_reference == "propagated" else 0):
         A, y, sigma = build_system(log, seg, cfg, propagated_references(log, seg, refs, theta, cfg.use_rest),
                                    M_scale=M_scale)
