@@ -109,7 +109,17 @@ class EKFOptions:
     updates is more than this many degrees from "up" (linear acceleration averages out, a lost attitude
     does not); recover_realign_deg: below this (degrees) the reset only re-opens the attitude covariance (to
     twice the averaged error) and the regular gated updates correct it; above it the error is beyond the
-    small-angle measurement model, and the attitude is first turned in closed form (:meth:`_lost_attitude`).
+    small-angle measurement model, and the attitude is first turned in closed form (:meth:`_lost_attitude`);
+    the magnetometer has the same recovery for the heading (:meth:`_lost_heading`): after ``recover_after`` s of
+    magnetometer updates that pass the norm gate but fail the chi-square gate, with the field averaged over
+    them within ``mag_dip_tol_deg`` of the reference's dip (so the field itself is the undisturbed one and
+    the filter's heading is what is wrong, e.g. after a long disturbance during which the gyro alone carried
+    the heading), the heading is turned onto it and its variance re-opened; 0 disables both recoveries;
+    mag_ref_time: s; when ``mag_ref`` is None the reference field is the mean world-frame field over the
+    magnetometer samples of the first ``mag_ref_time`` seconds (while the accelerometer levels the
+    attitude; no magnetometer update meanwhile), then turned about "down" so that its horizontal part points
+    north (the attitude is turned with it); one noisy sample would put its noise into the dip, which the
+    field update then imposes on the tilt.  0: the field of the first sample.
     """
 
     update_every: int | None = None
@@ -126,6 +136,9 @@ class EKFOptions:
     recover_std: float = 0.5
     recover_min_deg: float = 5.0
     recover_realign_deg: float = 15.0
+    mag_dip_tol_deg: float | None = 5.0
+    matrix_learn_acc: float | None = None
+    mag_ref_time: float = 1.0
 
 
 def quat_exp(x, y, z):
@@ -191,15 +204,17 @@ def skew3(v):
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
-def acc_measurement(f_sum, n, noise: NoiseConfig):
+def acc_measurement(f_sum, n, noise: NoiseConfig, dev2_sum=0.0):
     """Accelerometer update terms from the world-frame sum ``f_sum`` (m/s^2) of ``n`` gated samples.
 
-    Returns ``(z, y, Ha, R)``: the averaged specific force in NED, the innovation ``z - (0, 0, -g)``, the
-    3x3 attitude block of H (``[v]x``) and the 3x3 measurement covariance, (m/s^2)^2.
+    ``dev2_sum`` is the sum of ``(|a_k| - g)^2`` over those samples, (m/s^2)^2: with
+    ``NoiseConfig.acc_motion_gain`` it sizes the motion term.  Returns ``(z, y, Ha, R)``: the averaged specific
+    force in NED, the innovation ``z - (0, 0, -g)``, the 3x3 attitude block of H (``[v]x``) and the 3x3
+    measurement covariance ``(acc_noise^2/n + acc_motion^2 + acc_motion_gain^2 dev2_sum/n) I3``, (m/s^2)^2.
     """
     z = f_sum / n
     v = np.array([0.0, 0.0, -noise.gravity])
-    R = (noise.acc_noise**2 / n + noise.acc_motion**2) * np.eye(3)
+    R = (noise.acc_noise**2 / n + noise.acc_motion**2 + noise.acc_motion_gain**2 * dev2_sum / n) * np.eye(3)
     return z, z - v, skew3(v), R
 
 
@@ -303,12 +318,20 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self.count = 0
         self.acc_sum = np.zeros(3)
         self.acc_n = 0
+        self.acc_dev2 = 0.0  # sum of (|a_k| - g)^2 over the pending accelerometer samples
         self.mag_sum = np.zeros(3)
         self.mag_n = 0
         self.last = {}  # outcome of the last update interval (innovations, NIS, flags)
         self.n_samples = 0
-        self.n_updates = {"acc": 0, "mag": 0, "acc_rejected": 0, "mag_rejected": 0, "attitude_resets": 0}
+        self.n_updates = {"acc": 0, "mag": 0, "acc_rejected": 0, "mag_rejected": 0, "attitude_resets": 0,
+                          "heading_resets": 0}
         self._clear_rejected()  # rejected accelerometer intervals since the last accepted one (recover_after)
+        self._clear_rejected_mag()
+        self.hold_matrix = False  # the last update interval may not change D (matrix_learn_acc)
+        self._mag_ref_left = 0  # samples still to average into the reference field (mag_ref_time)
+        self._mag_ref_sum = np.zeros(3)
+        self._mag_ref_n = 0
+        self.mag_ref_changed = False  # set when the averaged reference replaced the provisional one
         self._sync_x()
         self.x_prior = self.x.copy()
         self.x_post = self.x.copy()
@@ -383,6 +406,8 @@ class GyroCalEKF(ExtendedKalmanFilter):
             self.q = triad(acc, mag if use_mag else None, self.mag_ref)
         if use_mag and self.mag_ref is None:
             self.mag_ref = qt.rotate(self.q, np.asarray(mag, dtype=float))
+            # provisional (its norm serves the norm gate); replaced by the average (EKFOptions.mag_ref_time)
+            self._mag_ref_left = int(round(self.options.mag_ref_time * self.rate))
         o = self.options
         self.P[ATT, :] = 0.0
         self.P[:, ATT] = 0.0
@@ -459,6 +484,8 @@ class GyroCalEKF(ExtendedKalmanFilter):
             self.P_post = self.P.copy()
             return False, nis
         K = PHT @ SI
+        if self.hold_matrix:
+            K[MAT] = 0.0  # Schmidt "consider" update of D: see EKFOptions.matrix_learn_acc
         self.K = K
         I_KH = np.eye(15) - K @ H
         P = I_KH @ self.P @ I_KH.T + K @ R @ K.T
@@ -495,9 +522,11 @@ class GyroCalEKF(ExtendedKalmanFilter):
         nominal attitude, to the pending averages if it passes the norm gates."""
         Rq = quat_matrix(self.q)
         acc = np.asarray(acc, dtype=float)
-        if abs(math.sqrt(acc @ acc) - self.noise.gravity) < self.noise.acc_gate:
+        dev = math.sqrt(acc @ acc) - self.noise.gravity
+        if abs(dev) < self.noise.acc_gate:
             self.acc_sum = self.acc_sum + Rq @ acc
             self.acc_n += 1
+            self.acc_dev2 += dev * dev
         if mag is not None and self.options.mag_mode != "off" and self.mag_ref is not None:
             mag = np.asarray(mag, dtype=float)
             ref = math.sqrt(self.mag_ref @ self.mag_ref)
@@ -514,17 +543,21 @@ class GyroCalEKF(ExtendedKalmanFilter):
         Clears the pending sums; returns ``(stacked, last)`` with ``last`` the per-sensor outcome.
         """
         last = {"acc_y": None, "acc_nis": np.nan, "acc_used": False, "acc_n": self.acc_n,
-                "mag_y": None, "mag_nis": np.nan, "mag_used": False, "mag_n": self.mag_n, "attitude_reset": False}
+                "mag_y": None, "mag_nis": np.nan, "mag_used": False, "mag_n": self.mag_n, "attitude_reset": False,
+                "heading_reset": False}
         parts = []
         first_SI = None  # S^-1 of the first stacked part at the current P (reused by the fast core)
+        learning = self._mag_ref_left > 0
+        if learning:  # first: it may turn the heading, which the accelerometer part must see
+            self._learn_mag_ref()
         Paa = self.P[ATT, ATT]
         if self.acc_n > 0:
-            z, y, Ha, R = acc_measurement(self.acc_sum, self.acc_n, self.noise)
+            z, y, Ha, R = acc_measurement(self.acc_sum, self.acc_n, self.noise, self.acc_dev2)
             SI_acc = inv_small(Ha @ Paa @ Ha.T + R)
             nis = float(y @ SI_acc @ y)
             ok = nis < self._chi2_3
             if not ok and self._lost_attitude():
-                z, y, Ha, R = acc_measurement(self.acc_sum, self.acc_n, self.noise)
+                z, y, Ha, R = acc_measurement(self.acc_sum, self.acc_n, self.noise, self.acc_dev2)
                 Paa = self.P[ATT, ATT]
                 nis = float(y @ inv_small(Ha @ Paa @ Ha.T + R) @ y)
                 ok = nis < self._chi2_3
@@ -536,25 +569,44 @@ class GyroCalEKF(ExtendedKalmanFilter):
             if ok:
                 parts.append((z, y, Ha, R))
                 first_SI = None if last["attitude_reset"] else SI_acc
-        if self.mag_n > 0:
+        if self.mag_n > 0 and not learning:
             mode = self.options.mag_mode
+            gate = self._chi2_3 if mode == "field" else self._chi2_1
             z, y, Ha, R = mag_measurement(self.mag_sum, self.mag_n, self.mag_ref, mode, self.noise)
             SI_mag = inv_small(Ha @ Paa @ Ha.T + R)
             nis = float(y @ SI_mag @ y)
-            ok = nis < (self._chi2_3 if mode == "field" else self._chi2_1)
+            dip_ok = self._dip_ok(z)
+            ok = dip_ok and nis < gate
+            if not ok and dip_ok and self._lost_heading():
+                z, y, Ha, R = mag_measurement(self.mag_sum, self.mag_n, self.mag_ref, mode, self.noise)
+                Paa = self.P[ATT, ATT]
+                SI_mag = inv_small(Ha @ Paa @ Ha.T + R)
+                nis = float(y @ SI_mag @ y)
+                ok = nis < gate
+                last["heading_reset"] = True
+                if parts:  # the accelerometer part was computed before the turn: its S^-1 is stale
+                    first_SI = None
+            if ok:
+                self._clear_rejected_mag()
             last.update(mag_y=y, mag_nis=nis, mag_used=ok)
             self.n_updates["mag" if ok else "mag_rejected"] += 1
             if ok:
                 if not parts:
                     first_SI = SI_mag
                 parts.append((z, y, Ha, R))
+        self.acc_dev2_last, self.acc_n_last, self.count_last = self.acc_dev2, self.acc_n, max(self.count, 1)
         self.acc_sum = np.zeros(3)
         self.acc_n = 0
+        self.acc_dev2 = 0.0
         self.mag_sum = np.zeros(3)
         self.mag_n = 0
         self.count = 0
         self.last = last
         self._gate_SI = first_SI
+        lim = self.options.matrix_learn_acc
+        # quiet: most samples passed the norm gate and their RMS | |a| - g | is below the limit
+        self.hold_matrix = lim is not None and not (2 * self.acc_n_last >= self.count_last
+                                                    and self.acc_dev2_last < lim * lim * self.acc_n_last)
         if not parts:
             return None, last
         if len(parts) == 1:
@@ -620,6 +672,76 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self.P[ATT, ATT] = o.recover_std**2 * np.eye(3)
         self._sync_x()
         return True
+
+    def _learn_mag_ref(self):
+        """Add the interval's world-frame field to the reference average (:class:`EKFOptions` ``mag_ref_time``);
+        when the time is up, set ``mag_ref`` to the average turned to magnetic north and turn the attitude,
+        the pending sums and the attitude covariance with it."""
+        self._mag_ref_sum = self._mag_ref_sum + self.mag_sum
+        self._mag_ref_n += self.mag_n
+        self._mag_ref_left -= self.count
+        if self._mag_ref_left > 0 or self._mag_ref_n == 0:  # time not up, or no sample passed the norm gate yet
+            self._mag_ref_left = max(self._mag_ref_left, 1)
+            return
+        self._mag_ref_left = 0
+        m = self._mag_ref_sum / self._mag_ref_n
+        self._turn_heading(-math.atan2(m[1], m[0]))
+        self.mag_ref = np.array([math.hypot(m[0], m[1]), 0.0, m[2]])
+        self.mag_ref_changed = True
+
+    def _turn_heading(self, psi):
+        """Turn the nominal attitude by ``psi`` rad about "down" (world frame), with the pending world-frame
+        sums and the attitude block of the covariance (the error is world-frame)."""
+        dq = quat_exp(0.0, 0.0, psi)
+        self.q = quat_mul(dq, self.q)
+        Rz = quat_matrix(dq)
+        self.acc_sum = Rz @ self.acc_sum
+        self.mag_sum = Rz @ self.mag_sum
+        self.P[ATT, :] = Rz @ self.P[ATT, :]
+        self.P[:, ATT] = self.P[:, ATT] @ Rz.T
+        self._sync_x()
+
+    def _dip_ok(self, m):
+        """The world-frame field ``m`` has the reference's dip within ``mag_dip_tol_deg`` (a disturbance such as a
+        nearby magnet turns the field out of the reference's dip as well; the tilt is the accelerometer's)."""
+        tol = self.options.mag_dip_tol_deg
+        if tol is None:
+            return True
+        r = self.mag_ref
+        d = math.atan2(m[2], math.hypot(m[0], m[1])) - math.atan2(r[2], math.hypot(r[0], r[1]))
+        return abs(math.degrees(d)) <= tol
+
+    def _lost_heading(self):
+        """Count a chi-square rejection of a norm-gated magnetometer update; after ``recover_after`` s of them,
+        if the field averaged over them has the reference's dip (within ``mag_dip_tol_deg``), turn the heading
+        onto it and re-open its variance (see :class:`EKFOptions`); returns True when it did."""
+        o = self.options
+        if o.recover_after <= 0 or self.mag_n < max(1, self.count // 2):
+            return False
+        self._mag_rejected_samples += self.count
+        self._mag_rejected_sum += self.mag_sum
+        self._mag_rejected_n += self.mag_n
+        if self._mag_rejected_samples < o.recover_after * self.rate:
+            return False
+        m_avg = self._mag_rejected_sum / self._mag_rejected_n
+        self._clear_rejected_mag()
+        r = self.mag_ref
+        m = self.mag_sum / self.mag_n  # the heading is drifting: turn onto this interval's field, not the average
+        if not self._dip_ok(m_avg):
+            return False
+        psi = math.atan2(m[0] * r[1] - m[1] * r[0], m[0] * r[0] + m[1] * r[1])
+        self.n_updates["heading_resets"] += 1
+        self._turn_heading(psi)
+        # the heading row of the covariance loses its correlations: the turn came from outside the model
+        self.P[2, :] = 0.0
+        self.P[:, 2] = 0.0
+        self.P[2, 2] = o.recover_std**2
+        return True
+
+    def _clear_rejected_mag(self):
+        self._mag_rejected_samples = 0
+        self._mag_rejected_sum = np.zeros(3)
+        self._mag_rejected_n = 0
 
     def _clear_rejected(self):
         self._acc_rejected_samples = 0

@@ -51,7 +51,7 @@ class EKFResult(TypedDict):
     acc_nis, mag_nis (N,) normalised innovation squared; acc_used, mag_used (N,) bool, the update passed the
     chi-square gate; acc_samples, mag_samples (N,) int, samples of the interval that passed the norm gate;
     attitude_reset (N,) bool, the filter declared its attitude lost and re-opened its covariance
-    (``EKFOptions.recover_after``).
+    (``EKFOptions.recover_after``); heading_reset (N,) bool, the same for the heading from the magnetometer.
     """
 
     t: np.ndarray
@@ -71,6 +71,7 @@ class EKFResult(TypedDict):
     acc_samples: np.ndarray
     mag_samples: np.ndarray
     attitude_reset: np.ndarray
+    heading_reset: np.ndarray
 
 
 def _allocate(t):
@@ -82,7 +83,7 @@ def _allocate(t):
         update=np.zeros(n, bool), acc_innovation=nan3, mag_innovation=nan3.copy(),
         acc_nis=np.full(n, np.nan), mag_nis=np.full(n, np.nan), acc_used=np.zeros(n, bool),
         mag_used=np.zeros(n, bool), acc_samples=np.zeros(n, int), mag_samples=np.zeros(n, int),
-        attitude_reset=np.zeros(n, bool),
+        attitude_reset=np.zeros(n, bool), heading_reset=np.zeros(n, bool),
     )
 
 
@@ -114,6 +115,7 @@ def _record_last(res, k, last):
     res["acc_samples"][k] = last["acc_n"]
     res["mag_samples"][k] = last["mag_n"]
     res["attitude_reset"][k] = last.get("attitude_reset", False)
+    res["heading_reset"][k] = last.get("heading_reset", False)
     if last["acc_y"] is not None:
         res["acc_innovation"][k] = last["acc_y"]
         res["acc_nis"][k] = last["acc_nis"]
@@ -244,6 +246,8 @@ def _sparse_update(ekf, z, y, Ha, R):
         PHt = P[:, ATT] @ H.T
         S = H @ PHt[ATT] + R[lo:hi, lo:hi]
         K = PHt @ (first_SI if lo == 0 and first_SI is not None else inv_small(S))
+        if ekf.hold_matrix:
+            K[3:12] = 0.0  # Schmidt "consider" update of D (EKFOptions.matrix_learn_acc)
         KHP = K @ PHt.T
         P = P - KHP - KHP.T + (K @ S) @ K.T
         dx += K @ (y[lo:hi] - H @ dx[ATT])
@@ -281,20 +285,26 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
     W = np.array([noise.matrix_rw**2] * 9 + [noise.bias_rw**2] * 3)
     sqrtW = np.sqrt(W)
     # norm gates, vectorised once; rejected samples are zeroed so that block sums can use all of them
-    acc_ok = np.abs(np.linalg.norm(acc, axis=1) - g) < noise.acc_gate
+    acc_dev = np.linalg.norm(acc, axis=1) - g
+    acc_ok = np.abs(acc_dev) < noise.acc_gate
+    acc_dev2 = np.concatenate([[0.0], np.cumsum(np.where(acc_ok, acc_dev * acc_dev, 0.0))])
     acc_z = np.where(acc_ok[:, None], acc, 0.0)
     acc_cnt = np.concatenate([[0], np.cumsum(acc_ok)])
     use_mag = use_mag and ekf.mag_ref is not None
-    if use_mag:
+    AM = np.concatenate([acc_z, np.zeros_like(acc_z)], axis=1)  # (N, 6): gated acc, gated mag
+
+    def gate_mag():
+        """Norm gate of the magnetometer against the current |mag_ref| (again when the reference is set)."""
         mref = math.sqrt(float(ekf.mag_ref @ ekf.mag_ref))
-        mag_norm = np.linalg.norm(mag, axis=1)
-        mag_ok = np.abs(mag_norm - mref) < noise.mag_gate_rel * mref
-        mag_z = np.where(mag_ok[:, None], mag, 0.0)
-        mag_cnt = np.concatenate([[0], np.cumsum(mag_ok)])
+        mag_ok = np.abs(np.linalg.norm(mag, axis=1) - mref) < noise.mag_gate_rel * mref
+        AM[:, 3:] = np.where(mag_ok[:, None], mag, 0.0)
+        return np.concatenate([[0], np.cumsum(mag_ok)])
+
+    if use_mag:
+        mag_cnt = gate_mag()
     ue = ekf.update_every
     quat = res["quat"]
     wts_by_n, tau_cache = {}, {}  # per-sample weights of the block sums (see below), per block size
-    AM = np.concatenate([acc_z, mag_z if use_mag else np.zeros_like(acc_z)], axis=1)  # (N, 6)
     diag_acc, diag_mag = np.array([0, 7, 14]), np.array([3, 10, 17])
     # uniform steps (to 1e-9 relative: k / rate time stamps differ in the last bits) take the cached paths
     uniform = N > 2 and bool(np.allclose(dts[1:], dts[1], rtol=1e-9, atol=0.0))
@@ -379,6 +389,7 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
         if ca:
             ekf.acc_sum = ekf.acc_sum + Y[:, diag_acc].sum(axis=1)
             ekf.acc_n += int(ca)
+            ekf.acc_dev2 += float(acc_dev2[j] - acc_dev2[i])
         if use_mag:
             cm = mag_cnt[j] - mag_cnt[i]
             if cm:
@@ -390,6 +401,9 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
             stacked, last = ekf.gated_measurements()
             if stacked is not None:
                 _sparse_update(ekf, *stacked)
+            if ekf.mag_ref_changed:
+                ekf.mag_ref_changed = False
+                mag_cnt = gate_mag()
             quat[j - 1] = ekf.q
             r = rec[j - 1]
             r[:15] = ekf.P.diagonal()

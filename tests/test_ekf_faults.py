@@ -223,26 +223,29 @@ def magnet():
     return read_broad(os.path.join(DATA, "32_disturbed_attached_magnet_1cm_cut.hdf5"))
 
 
-def _broad_run(log, mag_mode):
+def _broad_run(log, mag_mode, **options):
     rate = log.rate
     rest = slice(0, int(4 * rate))
     noise = NoiseConfig(gyro_noise=float(np.mean(log.gyro[rest].std(axis=0))) / np.sqrt(rate),
                         acc_noise=float(np.mean(log.acc[rest].std(axis=0))),
                         mag_noise=float(np.mean(log.mag[rest].std(axis=0))), acc_motion=0.1)
     start = GyroCalibration(np.eye(3), np.zeros(3), np.diag([1e-4] * 12))
-    ekf = GyroCalEKF(start, noise, rate=rate, update_rate=20.0, mag_mode=mag_mode)
+    ekf = GyroCalEKF(start, noise, rate=rate, update_rate=20.0, mag_mode=mag_mode, **options)
     return ekf.run(log), ekf
 
 
 def test_broad_magnet_trial_field_mode_gates_the_disturbed_magnetometer(magnet):
-    """BROAD trial 32: during the motion the magnet's field fails the gates (mag_used < 5 % of the updates)
-    and the heading stays as good as with no magnetometer at all (RMS 4.4 vs 7.0 deg measured; bound:
-    not worse by more than 1 deg, and below 8 deg); inclination RMS below 10 deg (measured 7.6)."""
-    res_f, _ = _broad_run(magnet, "field")
+    """BROAD trial 32: the magnet arrives 2 s into the cut, still at rest.  During the motion its field fails
+    the gates (mag_used < 5 % of the updates); at rest before it arrives, after the 1 s in which the reference
+    field is averaged (``EKFOptions.mag_ref_time``), every update uses the magnetometer; the heading stays as
+    good as with no magnetometer at all (RMS 5.5 vs 7.0 deg measured; bound: not worse by more than 1 deg,
+    and below 8 deg); inclination RMS below 10 deg (measured 7.6)."""
+    res_f, ekf = _broad_run(magnet, "field")
     res_o, _ = _broad_run(magnet, "off")
     mv = res_f["update"] & magnet.truth["movement"]
     assert res_f["mag_used"][mv].mean() < 0.05
-    assert res_f["mag_used"][res_f["update"] & ~magnet.truth["movement"]].mean() > 0.2  # used at rest
+    undisturbed = (magnet.t > ekf.options.mag_ref_time + 0.1) & (magnet.t < 2.0) & res_f["update"]
+    assert undisturbed.sum() >= 10 and res_f["mag_used"][undisturbed].all()
     incl_f, head_f = _broad_errors(magnet, res_f)
     _, head_o = _broad_errors(magnet, res_o)
     rms = lambda a: float(np.sqrt(np.mean(a**2)))  # noqa: E731
@@ -287,9 +290,15 @@ def test_broad_tapping_trial_taps_are_gated(mag_mode):
     assert incl.max() < 3.0 and head.max() < 5.0
 
 
-@pytest.mark.xfail(strict=True, reason="known limitation: in heading mode the 1-D gate lets the magnet's field "
-                   "through (mag_used 16 %, heading RMS 38 deg measured); use mag_mode='field' near magnets")
 def test_broad_magnet_trial_heading_mode(magnet):
+    """Heading mode on the same cut: its 1-D chi-square gate alone let the magnet's field through (mag_used 16 %,
+    heading RMS 38 deg, before the dip gate); the dip gate (``EKFOptions.mag_dip_tol_deg``) stops it: heading
+    RMS 5.5 deg measured, bound 8; with the dip gate off the magnet gets through again."""
     res, _ = _broad_run(magnet, "heading")
     _, head = _broad_errors(magnet, res)
     assert float(np.sqrt(np.mean(head**2))) < 8.0
+    mv = res["update"] & magnet.truth["movement"]
+    assert res["mag_used"][mv].mean() < 0.05
+    res_nodip, _ = _broad_run(magnet, "heading", mag_dip_tol_deg=None)  # measured: 36 deg, 15 % used
+    _, head_nodip = _broad_errors(magnet, res_nodip)
+    assert float(np.sqrt(np.mean(head_nodip**2))) > 20.0
