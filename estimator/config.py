@@ -21,9 +21,6 @@ class NoiseConfig:
     acc_motion: std of the unmodelled (non-gravitational) acceleration left in an accelerometer update,
         m/s^2, added to its noise without averaging down (0 for a vehicle that moves at constant velocity
         between gated bursts; ~0.1 for hand-held motion);
-    acc_motion_gain: unitless; the motion term also grows with the motion the accelerometer itself shows:
-        ``acc_motion_gain^2 * mean_k (|a_k| - g)^2`` over the interval's samples is added to the variance of each
-        axis (``| |a| - g |`` is a lower bound of the non-gravitational acceleration; 0 disables it);
     mag_noise: magnetometer white noise std per sample, in the magnetometer's unit;
     mag_disturbance: std of the unmodelled field error in a magnetometer update (residual hard/soft iron,
         indoor field gradients), magnetometer unit, added without averaging down (0 in simulation);
@@ -45,7 +42,6 @@ class NoiseConfig:
     acc_noise: float = 0.05
     acc_gate: float = 0.5
     acc_motion: float = 0.0
-    acc_motion_gain: float = 0.0
     mag_noise: float = 0.5
     mag_disturbance: float = 0.0
     mag_gate_rel: float = 0.15

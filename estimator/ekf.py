@@ -46,7 +46,9 @@ Reset after each accepted update (``delta_hat = K y``)::
     q <- exp(eps_hat) ⊗ q,   D <- D + delta_d_hat,   b <- b + delta_b_hat,
     P <- G P G^T,   G = blockdiag(I3 + 0.5 [eps_hat]x, I12)
 
-and the pending (not yet used) world-frame averages are rotated by ``Exp(eps_hat)``.
+and the pending (not yet used) world-frame averages are rotated by ``Exp(eps_hat)``.  With
+``EKFOptions.matrix_learn_acc`` the D rows of K are zeroed in intervals that are not quiet (a Schmidt
+"consider" update; the Joseph form stays exact for that gain).
 
 filterpy vocabulary: ``x`` (15, 1) is the *nominal* state written as ``[rotation vector of q (rad),
 vec(D), b]``; ``P`` is the covariance of the error state above; ``F`` and ``Q`` are those of the last
@@ -119,7 +121,14 @@ class EKFOptions:
     magnetometer samples of the first ``mag_ref_time`` seconds (while the accelerometer levels the
     attitude; no magnetometer update meanwhile), then turned about "down" so that its horizontal part points
     north (the attitude is turned with it); one noisy sample would put its noise into the dip, which the
-    field update then imposes on the tilt.  0: the field of the first sample.
+    field update then imposes on the tilt.  0: the field of the first sample;
+    matrix_learn_acc: m/s^2 or None; when set, an update interval may change D only if it is quiet: at least
+    half of its samples passed the accelerometer's norm gate and their RMS of ``|a_k| - g`` is below this.
+    Elsewhere the update is a Schmidt "consider" update of D: its gain rows for D are zero (``K[3:12] = 0``),
+    the Joseph form keeps P the covariance of that suboptimal estimator, so D's uncertainty still widens the
+    attitude's and D keeps its prior where the data cannot inform it.  Real hand-held motion (BROAD) carries
+    accelerations and field errors well beyond any white-noise model; without this they leak into D (|D - I|
+    5-7 % on BROAD's translation, tapping and magnet trials) and through D into the heading.  None: always learn.
     """
 
     update_every: int | None = None
@@ -204,17 +213,15 @@ def skew3(v):
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
-def acc_measurement(f_sum, n, noise: NoiseConfig, dev2_sum=0.0):
+def acc_measurement(f_sum, n, noise: NoiseConfig):
     """Accelerometer update terms from the world-frame sum ``f_sum`` (m/s^2) of ``n`` gated samples.
 
-    ``dev2_sum`` is the sum of ``(|a_k| - g)^2`` over those samples, (m/s^2)^2: with
-    ``NoiseConfig.acc_motion_gain`` it sizes the motion term.  Returns ``(z, y, Ha, R)``: the averaged specific
-    force in NED, the innovation ``z - (0, 0, -g)``, the 3x3 attitude block of H (``[v]x``) and the 3x3
-    measurement covariance ``(acc_noise^2/n + acc_motion^2 + acc_motion_gain^2 dev2_sum/n) I3``, (m/s^2)^2.
+    Returns ``(z, y, Ha, R)``: the averaged specific force in NED, the innovation ``z - (0, 0, -g)``, the
+    3x3 attitude block of H (``[v]x``) and the 3x3 measurement covariance, (m/s^2)^2.
     """
     z = f_sum / n
     v = np.array([0.0, 0.0, -noise.gravity])
-    R = (noise.acc_noise**2 / n + noise.acc_motion**2 + noise.acc_motion_gain**2 * dev2_sum / n) * np.eye(3)
+    R = (noise.acc_noise**2 / n + noise.acc_motion**2) * np.eye(3)
     return z, z - v, skew3(v), R
 
 
@@ -552,12 +559,12 @@ class GyroCalEKF(ExtendedKalmanFilter):
             self._learn_mag_ref()
         Paa = self.P[ATT, ATT]
         if self.acc_n > 0:
-            z, y, Ha, R = acc_measurement(self.acc_sum, self.acc_n, self.noise, self.acc_dev2)
+            z, y, Ha, R = acc_measurement(self.acc_sum, self.acc_n, self.noise)
             SI_acc = inv_small(Ha @ Paa @ Ha.T + R)
             nis = float(y @ SI_acc @ y)
             ok = nis < self._chi2_3
             if not ok and self._lost_attitude():
-                z, y, Ha, R = acc_measurement(self.acc_sum, self.acc_n, self.noise, self.acc_dev2)
+                z, y, Ha, R = acc_measurement(self.acc_sum, self.acc_n, self.noise)
                 Paa = self.P[ATT, ATT]
                 nis = float(y @ inv_small(Ha @ Paa @ Ha.T + R) @ y)
                 ok = nis < self._chi2_3
@@ -607,6 +614,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         # quiet: most samples passed the norm gate and their RMS | |a| - g | is below the limit
         self.hold_matrix = lim is not None and not (2 * self.acc_n_last >= self.count_last
                                                     and self.acc_dev2_last < lim * lim * self.acc_n_last)
+        last["matrix_held"] = self.hold_matrix
         if not parts:
             return None, last
         if len(parts) == 1:

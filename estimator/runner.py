@@ -51,7 +51,8 @@ class EKFResult(TypedDict):
     acc_nis, mag_nis (N,) normalised innovation squared; acc_used, mag_used (N,) bool, the update passed the
     chi-square gate; acc_samples, mag_samples (N,) int, samples of the interval that passed the norm gate;
     attitude_reset (N,) bool, the filter declared its attitude lost and re-opened its covariance
-    (``EKFOptions.recover_after``); heading_reset (N,) bool, the same for the heading from the magnetometer.
+    (``EKFOptions.recover_after``); heading_reset (N,) bool, the same for the heading from the magnetometer;
+    matrix_held (N,) bool, the update of that interval was not allowed to change D (``EKFOptions.matrix_learn_acc``).
     """
 
     t: np.ndarray
@@ -72,6 +73,7 @@ class EKFResult(TypedDict):
     mag_samples: np.ndarray
     attitude_reset: np.ndarray
     heading_reset: np.ndarray
+    matrix_held: np.ndarray
 
 
 def _allocate(t):
@@ -84,6 +86,7 @@ def _allocate(t):
         acc_nis=np.full(n, np.nan), mag_nis=np.full(n, np.nan), acc_used=np.zeros(n, bool),
         mag_used=np.zeros(n, bool), acc_samples=np.zeros(n, int), mag_samples=np.zeros(n, int),
         attitude_reset=np.zeros(n, bool), heading_reset=np.zeros(n, bool),
+        matrix_held=np.zeros(n, bool),
     )
 
 
@@ -116,6 +119,7 @@ def _record_last(res, k, last):
     res["mag_samples"][k] = last["mag_n"]
     res["attitude_reset"][k] = last.get("attitude_reset", False)
     res["heading_reset"][k] = last.get("heading_reset", False)
+    res["matrix_held"][k] = last.get("matrix_held", False)
     if last["acc_y"] is not None:
         res["acc_innovation"][k] = last["acc_y"]
         res["acc_nis"][k] = last["acc_nis"]

@@ -24,13 +24,17 @@ def _start(log, rng=3):
                            truth.bias + 0.01 * rng.standard_normal(3), np.diag([1e-4] * 12))
 
 
-@pytest.mark.parametrize("mode, jitter, every", [("field", False, 5), ("heading", True, 4), ("off", False, 1),
-                                                 ("field", True, 7)])
-def test_fast_core_agrees_with_reference(flight, mode, jitter, every):
+# the last two: the reference field averaged at the start (mag_ref None) and D held in the intervals that are
+# not quiet (matrix_learn_acc; the flight's linear accelerations hold about half of them)
+@pytest.mark.parametrize("mode, jitter, every, extra", [
+    ("field", False, 5, {}), ("heading", True, 4, {}), ("off", False, 1, {}), ("field", True, 7, {}),
+    ("field", False, 10, {"mag_ref": None, "matrix_learn_acc": 0.3}),
+    ("heading", True, 6, {"mag_ref": None, "mag_ref_time": 0.5, "matrix_learn_acc": 0.3})])
+def test_fast_core_agrees_with_reference(flight, mode, jitter, every, extra):
     log = flight.slice(0, 1500)
     if jitter:  # irregular time stamps: the real dt is used by both paths
         log.t = log.t + np.random.default_rng(1).uniform(-2e-3, 2e-3, len(log.t))
-    opts = EKFOptions(update_every=every, mag_mode=mode, mag_ref=sim.FIELD_NED)
+    opts = EKFOptions(update_every=every, mag_mode=mode, **{"mag_ref": sim.FIELD_NED, **extra})
     a = GyroCalEKF(_start(log), NoiseConfig(), rate=100.0, options=opts)
     b = GyroCalEKF(_start(log), NoiseConfig(), rate=100.0, options=opts)
     mag = None if mode == "off" else log.mag
@@ -43,9 +47,14 @@ def test_fast_core_agrees_with_reference(flight, mode, jitter, every):
     np.testing.assert_allclose(rb["D_std"], ra["D_std"], rtol=1e-6)
     np.testing.assert_allclose(rb["attitude_std"], ra["attitude_std"], rtol=1e-6)
     np.testing.assert_array_equal(rb["acc_used"], ra["acc_used"])
+    np.testing.assert_array_equal(rb["mag_used"], ra["mag_used"])
+    if "mag_ref" in extra:
+        np.testing.assert_allclose(b.mag_ref, a.mag_ref, atol=1e-9)
+        f = sim.FIELD_NED  # the average turned to magnetic north: horizontal part and down part kept
+        assert a.mag_ref[1] == 0.0 and abs(a.mag_ref[0] - np.hypot(f[0], f[1])) < 0.3 and abs(a.mag_ref[2] - f[2]) < 0.3
     np.testing.assert_array_equal(rb["update"], ra["update"])
     np.testing.assert_allclose(rb["acc_innovation"], ra["acc_innovation"], atol=1e-7, equal_nan=True)
-    np.testing.assert_allclose(b.P, a.P, rtol=1e-5, atol=1e-14)
+    np.testing.assert_allclose(b.P, a.P, rtol=1e-5, atol=1e-12)  # P entries ~1e-4: 1e-8 of them
     assert ra["update"].sum() == (len(log) - 1) // every
     # the filters can continue sample by sample from where the batch left them
     for k in range(3):

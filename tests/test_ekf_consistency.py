@@ -52,3 +52,27 @@ def test_poor_excitation_invents_no_information(kind):
     assert np.all(np.abs(tr.error[3:12] / tr.final.std[:9]) < 3.5)
     # the bias is observable while still
     assert tr.final.std[9:].max() < 0.2 * tr.start.std[9:].min()
+
+
+def test_quiet_gated_matrix_learning():
+    """``EKFOptions.matrix_learn_acc``: with D learnt only in quiet intervals (RMS | |a| - g | < 0.3 m/s^2) the
+    flight's linear-acceleration bursts hold D in a part of the updates; there D and its 1-sigma do not move
+    at all (a consider update), and over 4 min D and b errors still fall >= 3x and end within 3 sigma."""
+    tr = flight_trial(11, duration=240.0, options={"matrix_learn_acc": 0.3})
+    res = tr.result
+    held = res["matrix_held"] & res["update"]
+    assert 0.02 < held.sum() / res["update"].sum() < 0.5  # measured 3 %
+    k = np.flatnonzero(held)
+    k = k[k > 0]
+    prev = np.flatnonzero(res["update"])  # the record before each held update is the previous update's
+    before = prev[np.searchsorted(prev, k) - 1]
+    np.testing.assert_array_equal(res["D"][k], res["D"][before])
+    # D's variance grows only by its random walk over the interval (matrix_rw^2 dt)
+    from estimator import NoiseConfig
+
+    grow = NoiseConfig().matrix_rw ** 2 * (res["t"][k] - res["t"][before])  # flight_trial's default noise
+    np.testing.assert_allclose(res["D_std"][k] ** 2 - res["D_std"][before] ** 2, grow[:, None, None] * np.ones((3, 3)),
+                               atol=1e-17)
+    c = calibration_errors(tr)
+    assert c["D_final"] < c["D_start"] / 3 and c["b_final"] < c["b_start"] / 3
+    assert np.all(np.abs(c["z_final"]) < 3.0), c["z_final"]

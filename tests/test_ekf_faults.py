@@ -118,6 +118,37 @@ def test_gyro_spikes_without_recovery_stay_lost(flight):
     assert _frac(res, "acc_used", after) < 0.05
 
 
+def _heading_jump_under_disturbance(flight, jump_deg=60.0):
+    """The flight with the magnetometer disturbed from A to B (a 60 uT body-fixed offset, which the norm gate
+    rejects) and, in the middle of it, one gyro sample that turns the vehicle's integrated heading by
+    ``jump_deg`` about "down" (a pure heading error: the accelerometer cannot see it)."""
+    log = copy.deepcopy(flight)
+    dis = (log.t >= A) & (log.t < B)
+    log.mag[dis] += np.array([60.0, 0.0, 0.0])
+    k = int(0.5 * (A + B) * RATE)
+    dt = log.t[k] - log.t[k - 1]
+    w_world = np.array([0.0, 0.0, np.radians(jump_deg) / dt])
+    w_body = qt.rotate(qt.conjugate(log.truth["quat"][k - 1]), w_world)
+    log.gyro[k] += log.meta["true_calibration"].matrix @ w_body
+    return log
+
+
+def test_heading_recovers_after_a_disturbance(flight):
+    """A heading error carried through a magnetic disturbance: when the field comes back the chi-square gate
+    rejects it (the filter's heading variance is small), for ``recover_after`` = 10 s; then the field, which
+    has the reference's dip, turns the heading back (``heading_reset``).  Bound 0.5 deg from 15 s after the
+    disturbance; with the recovery disabled the heading stays 60 deg off."""
+    log = _heading_jump_under_disturbance(flight)
+    res, err, incl, ekf = _run(log)
+    _, during, after = _windows(log)
+    assert ekf.n_updates["heading_resets"] == 1 and res["heading_reset"][(log.t >= B) & (log.t < B + 12)].any()
+    assert _frac(res, "mag_used", during) < 0.02  # (the first interval holds samples from before A)
+    assert incl[log.t >= 10].max() < 0.5  # the tilt never suffers
+    _check_common(log, res, err, after_bound=0.5)
+    res0, err0, _, _ = _run(log, recover_after=0.0)
+    assert err0[after].min() > 50.0 and _frac(res0, "mag_used", after) == 0.0
+
+
 @pytest.mark.parametrize("mag_mode", ["field", "off"])
 def test_stuck_gyro_axis_resets_and_recovers(flight, mag_mode):
     """The y gyro axis stuck at its last value for 10 s: the attitude is lost while it lasts (bound 100 deg,
