@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -213,32 +214,44 @@ def skew3(v):
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+_I3 = np.eye(3)
+_HEADING_H = np.array([[0.0, 0.0, 1.0]])
+
+
+@lru_cache(maxsize=8)
+def _gravity_terms(g):
+    """(v, [v]x) of the gravity-direction measurement, ``v = (0, 0, -g)``: constant per g, so cached."""
+    v = np.array([0.0, 0.0, -g])
+    return v, skew3(v)
+
+
 def acc_measurement(f_sum, n, noise: NoiseConfig):
     """Accelerometer update terms from the world-frame sum ``f_sum`` (m/s^2) of ``n`` gated samples.
 
     Returns ``(z, y, Ha, R)``: the averaged specific force in NED, the innovation ``z - (0, 0, -g)``, the
-    3x3 attitude block of H (``[v]x``) and the 3x3 measurement covariance, (m/s^2)^2.
+    3x3 attitude block of H (``[v]x``) and the 3x3 measurement covariance ``(acc_noise^2/n + acc_motion^2) I3``,
+    (m/s^2)^2.
     """
     z = f_sum / n
-    v = np.array([0.0, 0.0, -noise.gravity])
-    R = (noise.acc_noise**2 / n + noise.acc_motion**2) * np.eye(3)
-    return z, z - v, skew3(v), R
+    v, Ha = _gravity_terms(noise.gravity)
+    return z, z - v, Ha, _I3 * (noise.acc_noise**2 / n + noise.acc_motion**2)
 
 
 def mag_measurement(m_sum, n, m_ref, mode, noise: NoiseConfig):
     """Magnetometer update terms from the world-frame sum ``m_sum`` of ``n`` gated samples.
 
-    ``mode="field"``: ``(z, y = z - m_ref, Ha = [m_ref]x, R = mag_noise^2/n I3)``; ``mode="heading"``: ``y`` is
-    the angle (rad) about the down axis from the horizontal part of ``z`` to that of ``m_ref``,
-    ``Ha = [[0, 0, 1]]`` and ``R = mag_noise^2 / (n |m_ref,h|^2)`` (rad^2).
+    ``mode="field"``: ``(z, y = z - m_ref, Ha = [m_ref]x, R = (mag_noise^2/n + mag_disturbance^2) I3)``;
+    ``mode="heading"``: ``y`` is the angle (rad) about the down axis from the horizontal part of ``z`` to that
+    of ``m_ref``, ``Ha = [[0, 0, 1]]`` and ``R = (mag_noise^2/n + mag_disturbance^2) / |m_ref,h|^2`` (rad^2).
     """
     z = m_sum / n
+    r = noise.mag_noise**2 / n + noise.mag_disturbance**2
     if mode == "field":
-        return z, z - m_ref, skew3(m_ref), (noise.mag_noise**2 / n + noise.mag_disturbance**2) * np.eye(3)
-    cross = z[0] * m_ref[1] - z[1] * m_ref[0]
-    dot = z[0] * m_ref[0] + z[1] * m_ref[1]
-    h2 = m_ref[0] ** 2 + m_ref[1] ** 2
-    return z, np.array([math.atan2(cross, dot)]), np.array([[0.0, 0.0, 1.0]]), np.array([[(noise.mag_noise**2 / n + noise.mag_disturbance**2) / h2]])
+        return z, z - m_ref, skew3(m_ref), _I3 * r
+    zx, zy, _ = z.tolist()
+    rx, ry, _ = m_ref.tolist()
+    return (z, np.array([math.atan2(zx * ry - zy * rx, zx * rx + zy * ry)]), _HEADING_H,
+            np.array([[r / (rx * rx + ry * ry)]]))
 
 
 def triad(acc, mag=None, mag_ref=None):
@@ -591,7 +604,8 @@ class GyroCalEKF(ExtendedKalmanFilter):
                 nis = float(y @ SI_mag @ y)
                 ok = nis < gate
                 last["heading_reset"] = True
-                if parts:  # the accelerometer part was computed before the turn: its S^-1 is stale
+                if parts:  # the accelerometer part was computed before the turn: recompute it
+                    parts[0] = acc_measurement(self.acc_sum, self.acc_n, self.noise)
                     first_SI = None
             if ok:
                 self._clear_rejected_mag()
@@ -715,9 +729,9 @@ class GyroCalEKF(ExtendedKalmanFilter):
         tol = self.options.mag_dip_tol_deg
         if tol is None:
             return True
-        r = self.mag_ref
-        d = math.atan2(m[2], math.hypot(m[0], m[1])) - math.atan2(r[2], math.hypot(r[0], r[1]))
-        return abs(math.degrees(d)) <= tol
+        mx, my, mz = m.tolist()
+        rx, ry, rz = self.mag_ref.tolist()
+        return abs(math.degrees(math.atan2(mz, math.hypot(mx, my)) - math.atan2(rz, math.hypot(rx, ry)))) <= tol
 
     def _lost_heading(self):
         """Count a chi-square rejection of a norm-gated magnetometer update; after ``recover_after`` s of them,

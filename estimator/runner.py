@@ -204,6 +204,8 @@ def _bilinear_tables():
 
 
 _QMUL, _QMAT = _bilinear_tables()
+#: ``(q @ _QLEFT).reshape(4, 4) = L^T`` with ``L`` the matrix of ``c -> q ⊗ c`` (so row vectors: ``c @ L^T``)
+_QLEFT = _QMUL.reshape(4, 16)  # rows j of _QMUL (the left factor), columns (k, i)
 
 
 def _qmul_many(a, b):
@@ -230,9 +232,9 @@ def _prefix_product(dq):
 def _sparse_update(ekf, z, y, Ha, R):
     """Joint Joseph-form update with H = [Ha, 0] (attitude columns only), then the reset.
 
-    A stacked accelerometer + magnetometer measurement (independent noise) is processed as two sequential
-    3-row updates, the second with its innovation re-linearised at the first's estimate, ``y2 - Ha2 dx``:
-    exactly the joint update, with closed-form 3x3 inverses.
+    ``P H^T = P[:, :3] Ha^T`` and ``S = Ha P_aa Ha^T + R``; the Joseph form is applied expanded,
+    ``P - K (P H^T)^T - (P H^T) K^T + K S K^T`` (valid for any gain, so also for the consider update that zeroes
+    D's rows of K).  A 3-row measurement reuses the gate's ``S^-1`` (same P, same S).
     """
     P = ekf.P
     ekf.z = z[:, None]
@@ -240,25 +242,20 @@ def _sparse_update(ekf, z, y, Ha, R):
     ekf.set_lazy_S(Ha, P[ATT, ATT].copy(), R)  # S (and SI) computed on access
     ekf.R = R
     ekf._log_likelihood = ekf._likelihood = ekf._mahalanobis = None
-    m = len(y)
-    cuts = [(0, m)] if m <= 3 else [(0, 3), (3, m)]
-    dx = np.zeros(15)
-    Ks = []
-    first_SI = getattr(ekf, "_gate_SI", None)  # the gate's S^-1 of the first part: same P, same S
-    for lo, hi in cuts:
-        H = Ha[lo:hi]
-        PHt = P[:, ATT] @ H.T
-        S = H @ PHt[ATT] + R[lo:hi, lo:hi]
-        K = PHt @ (first_SI if lo == 0 and first_SI is not None else inv_small(S))
-        if ekf.hold_matrix:
-            K[3:12] = 0.0  # Schmidt "consider" update of D (EKFOptions.matrix_learn_acc)
-        KHP = K @ PHt.T
-        P = P - KHP - KHP.T + (K @ S) @ K.T
-        dx += K @ (y[lo:hi] - H @ dx[ATT])
-        Ks.append(K)
-    ekf.P = P
-    ekf.K = Ks[0] if len(Ks) == 1 else np.concatenate(Ks, axis=1)
-    ekf.reset(dx, sync=False)
+    PHt = P[:, ATT] @ Ha.T
+    S = Ha @ PHt[ATT] + R
+    first_SI = getattr(ekf, "_gate_SI", None)  # the gate's S^-1: same P, same S for a single sensor
+    if len(y) <= 3:
+        SI = first_SI if first_SI is not None else inv_small(S)
+    else:
+        SI = np.linalg.inv(S)
+    K = PHt @ SI
+    if ekf.hold_matrix:
+        K[3:12] = 0.0  # Schmidt "consider" update of D (EKFOptions.matrix_learn_acc)
+    KPh = K @ PHt.T
+    ekf.P = P - KPh - KPh.T + (K @ S) @ K.T
+    ekf.K = K
+    ekf.reset(K @ y, sync=False)
 
 
 def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
@@ -310,6 +307,7 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
     quat = res["quat"]
     wts_by_n, tau_cache = {}, {}  # per-sample weights of the block sums (see below), per block size
     diag_acc, diag_mag = np.array([0, 7, 14]), np.array([3, 10, 17])
+    diag_rw = np.arange(3, 15) * 16  # flat indices of P's D and b diagonal
     # uniform steps (to 1e-9 relative: k / rate time stamps differ in the last bits) take the cached paths
     uniform = N > 2 and bool(np.allclose(dts[1:], dts[1], rtol=1e-9, atol=0.0))
     d_uniform = float(np.mean(dts[1:])) if uniform else None
@@ -328,10 +326,9 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
         dq[:, 0] = np.cos(h)
         dq[:, 1:] = v * (0.5 * np.sin(h) / h)[:, None]
         C = _prefix_product(dq) if n > 1 else dq
-        qw, qx, qy, qz = ekf.q.tolist()
         qs = np.empty((n + 1, 4))
         qs[0] = ekf.q
-        qs[1:] = C @ np.array([[qw, qx, qy, qz], [-qx, qw, qz, -qy], [-qy, -qz, qw, qx], [-qz, qy, -qx, qw]])
+        qs[1:] = C @ (ekf.q @ _QLEFT).reshape(4, 4)  # q_0 ⊗ C_k as C_k times q_0's left-product matrix
         Rm = _matrices(qs)  # (n+1, 9): start of step k = Rm[k], end = Rm[k+1]
         # transition: S = sum_k G_k with G_k = -[A_k kron(I, w_k^T), A_k], A_k = dt_k R_{k-1} M, from the sums
         # Tw = sum_k dt_k R_{k-1} (x) wJ_k and Tb = sum_k dt_k R_{k-1}; the tau-weighted twins give
@@ -383,7 +380,7 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
         P[ATT, ATT] = 0.5 * (Paa + Paa.T)
         P[ATT, 3:] = X + S2 * W
         P[3:, ATT] = P[ATT, 3:].T
-        P[3:, 3:] += np.diag(W * dt.sum())
+        P.flat[diag_rw] += W * dt.sum()
         qe = qs[-1]
         ekf.q = qe / (math.sqrt(float(qe @ qe)) * (-1.0 if qe[0] < 0 else 1.0))
         ekf.n_samples += n

@@ -69,3 +69,5 @@ def test_refine_exit_statuses(session, tmp_path, capsys):
     assert main(["refine", str(tmp_path / "bad.csv"), "--out", str(tmp_path / "y.json")]) == 3
     assert "no accelerometer update passed its gates" in capsys.readouterr().err
     assert not (tmp_path / "y.json").exists()
+    assert main(["refine", str(d / "flight.csv"), "--out", str(tmp_path / "z.json"), "--matrix-learn-acc", "-1"]) == 2
+    assert "--matrix-learn-acc -1.0: must be >= 0" in capsys.readouterr().err and not (tmp_path / "z.json").exists()

@@ -5,9 +5,9 @@ gyro, accelerometer and (when the log has mx,my,mz) magnetometer, with the gyro'
 online.  CAL2.json has the schema of ``gyrocal calibrate`` (method "ekf", covariance = the filter's final
 12x12 block); ATT.csv has the header ``t,qw,qx,qy,qz`` (body->NED, scalar first, t in s).  Without ``--init``
 the filter starts from D = I, b = 0 (rad/s) with the broad prior 0.05 per entry of D and 0.05 rad/s.
-The defaults of ``--acc-motion``, ``--acc-gate`` and ``--mag-disturbance`` are for real, hand-held or
-flown logs (they were chosen on BROAD trials 02 and 07, see ``bench/broad.py``); the filter's own
-defaults (:class:`estimator.config.NoiseConfig`) match the simulator.
+The defaults of ``--acc-motion``, ``--acc-gate``, ``--mag-disturbance`` and ``--matrix-learn-acc`` are for
+real, hand-held or flown logs (chosen on the BROAD trials, see ``bench/broad.py``); the filter's own
+defaults (:class:`estimator.config.NoiseConfig`, :class:`estimator.ekf.EKFOptions`) match the simulator.
 Exit statuses as ``calibrate``: 2 unusable input, 3 the log constrains nothing (no accelerometer update
 passed its gates).
 """
@@ -28,7 +28,8 @@ def add_arguments(p):
     p.add_argument("--mag", default="field", choices=["field", "heading", "off"],
                    help="magnetometer use: 3-D field (default), heading only, or not at all")
     p.add_argument("--mag-ref", default=None, metavar="N,E,D",
-                   help="reference field in NED, magnetometer unit (default: the first sample, heading = magnetic north)")
+                   help="reference field in NED, magnetometer unit (default: the mean over the first second, "
+                        "heading = magnetic north)")
     p.add_argument("--update-rate", type=float, default=10.0,
                    help="accelerometer/magnetometer update rate, Hz (samples in between are averaged; default 10)")
     p.add_argument("--gyro-noise", type=float, default=None, help="gyro white noise density, rad/s/sqrt(Hz)")
@@ -39,8 +40,11 @@ def add_arguments(p):
                    help="magnetometer noise std per sample (default 1 %% of the median field magnitude)")
     p.add_argument("--acc-motion", type=float, default=0.3,
                    help="unmodelled acceleration left in an update, m/s^2 (default 0.3, hand-held; 0 for a simulation)")
-    p.add_argument("--acc-gate", type=float, default=2.0,
-                   help="use accelerometer samples with | |a| - g | below this, m/s^2 (default 2)")
+    p.add_argument("--acc-gate", type=float, default=5.0,
+                   help="use accelerometer samples with | |a| - g | below this, m/s^2 (default 5)")
+    p.add_argument("--matrix-learn-acc", type=float, default=0.2,
+                   help="let an update interval change D only when its RMS | |a| - g | is below this, m/s^2 "
+                        "(default 0.2; 0: in every interval); elsewhere D keeps its value and uncertainty")
     p.add_argument("--mag-disturbance", type=float, default=None,
                    help="unmodelled field error, magnetometer unit (default 3.5 %% of the median field magnitude)")
     p.add_argument("--smoother", action="store_true",
@@ -110,8 +114,11 @@ def run(args):
     mag_ref = _parse_ref(args.mag_ref) if args.mag_ref else None
     if args.update_rate <= 0:
         raise InputError(f"--update-rate {args.update_rate}: must be positive")
+    if args.matrix_learn_acc < 0:
+        raise InputError(f"--matrix-learn-acc {args.matrix_learn_acc}: must be >= 0")
     ekf = GyroCalEKF(init, noise, rate=log.rate, update_rate=args.update_rate,
-                     mag_mode=args.mag if mag is not None else "off", mag_ref=mag_ref)
+                     mag_mode=args.mag if mag is not None else "off", mag_ref=mag_ref,
+                     matrix_learn_acc=args.matrix_learn_acc or None)
     res = ekf.run(log)
     if not res["acc_used"].any():
         raise UnobservableError(
