@@ -87,8 +87,8 @@ class EKFOptions:
     update_every: samples per measurement update (the accelerometer and magnetometer are averaged over
     them); None: ``round(rate / update_rate)``; update_rate: Hz, used when update_every is None;
     mag_mode: "field" (3-D field in NED), "heading" (heading angle only) or "off";
-    mag_ref: reference field in NED (magnetometer unit); None: estimated from the first sample with the
-    heading referred to magnetic north (declination 0);
+    mag_ref: reference field in NED (magnetometer unit); None: estimated at the start (``mag_ref_time``) with
+    the heading referred to magnetic north (declination 0);
     init_tilt_std, init_heading_std: 1-sigma of the initial attitude (rad) about the horizontal axes and the
     vertical; prior_matrix_std (unitless, per entry of D, relative to the scale of D) and prior_bias_std
     (output unit per unit of D's scale) are the broad prior used when the starting calibration has no
@@ -416,8 +416,9 @@ class GyroCalEKF(ExtendedKalmanFilter):
         """Set the attitude from one accelerometer (+ magnetometer) sample (:func:`triad`) or from ``q0``.
 
         Also sets the initial attitude covariance (``init_tilt_std``, ``init_heading_std``) and, when the
-        magnetometer is used and no ``mag_ref`` was given, estimates it: ``mag_ref = R(q0) mag`` (the field
-        of the first sample in NED, heading = magnetic north).
+        magnetometer is used and no ``mag_ref`` was given, a provisional one: ``mag_ref = R(q0) mag`` (the field
+        of the first sample in NED, heading = magnetic north), replaced after ``mag_ref_time`` s by the average
+        (:class:`EKFOptions`).
         """
         use_mag = mag is not None and self.options.mag_mode != "off"
         if q0 is not None:
