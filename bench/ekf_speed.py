@@ -40,7 +40,7 @@ def main(argv=None):
 
     for rate in (20.0, 10.0, 5.0):
         best = np.inf
-        for _ in range(a.repeat if rate == 20.0 else 1):
+        for _ in range(a.repeat):
             ekf = GyroCalEKF(None, rate=100.0, update_rate=rate, mag_ref=sim.FIELD_NED)
             t0 = time.process_time()
             ekf.run(log)

@@ -204,6 +204,11 @@ def _bilinear_tables():
 
 
 _QMUL, _QMAT = _bilinear_tables()
+#: ``(R^T A).reshape(3, 18) @ TRACES`` sums ``R_k a_k`` (column 0) and ``R_k m_k`` (column 1) over a block, for
+#: ``R`` the (n, 9) row-major rotation matrices and ``A`` the (n, 6) gated accelerometer and magnetometer samples
+TRACES = np.zeros((18, 2))
+TRACES[[0, 7, 14], 0] = 1.0
+TRACES[[3, 10, 17], 1] = 1.0
 #: ``(q @ _QLEFT).reshape(4, 4) = L^T`` with ``L`` the matrix of ``c -> q ⊗ c`` (so row vectors: ``c @ L^T``)
 _QLEFT = _QMUL.reshape(4, 16)  # rows j of _QMUL (the left factor), columns (k, i)
 
@@ -306,7 +311,6 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
     ue = ekf.update_every
     quat = res["quat"]
     wts_by_n, tau_cache = {}, {}  # per-sample weights of the block sums (see below), per block size
-    diag_acc, diag_mag = np.array([0, 7, 14]), np.array([3, 10, 17])
     diag_rw = np.arange(3, 15) * 16  # flat indices of P's D and b diagonal
     # uniform steps (to 1e-9 relative: k / rate time stamps differ in the last bits) take the cached paths
     uniform = N > 2 and bool(np.allclose(dts[1:], dts[1], rtol=1e-9, atol=0.0))
@@ -356,15 +360,16 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
         wt[:, 0:3] = vj
         wt[:, 3:6] = vj * tau_c
         T = Rm[:-1].T @ wt  # (9, 8): rows (a, l) of R, columns the weights
+        np.negative(T, out=T)  # every block of S carries the minus sign of G_k
         # S_D[a, i, j] = -sum_l M[l, i] Tw[a, l, j]: one broadcast matmul for S and its tau twin
         SD = M.T @ T[:, :6].reshape(3, 3, 6)  # (3, 3, 6): [a, i, (j | tau j)]
-        Sb = T[:, 6:].reshape(3, 3, 2)
+        Sb = T[:, 6:].reshape(3, 3, 2).transpose(0, 2, 1) @ M  # (3, 2, 3): [a, (1 | tau), i]
         S = np.empty((3, 12))
         S2 = np.empty((3, 12))
-        S[:, :9] = -SD[:, :, :3].reshape(3, 9)
-        S2[:, :9] = -SD[:, :, 3:].reshape(3, 9)
-        S[:, 9:] = -Sb[:, :, 0] @ M
-        S2[:, 9:] = -Sb[:, :, 1] @ M
+        S[:, :9] = SD[:, :, :3].reshape(3, 9)
+        S2[:, :9] = SD[:, :, 3:].reshape(3, 9)
+        S[:, 9:] = Sb[:, 0]
+        S2[:, 9:] = Sb[:, 1]
         # gyro noise: sum_k qg2 dt_k R_{k-1} M M^T R_{k-1}^T
         RM = Rm[:-1].reshape(n, 3, 3) @ M
         if uniform:
@@ -380,21 +385,21 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
         P[ATT, ATT] = 0.5 * (Paa + Paa.T)
         P[ATT, 3:] = X + S2 * W
         P[3:, ATT] = P[ATT, 3:].T
-        P.flat[diag_rw] += W * dt.sum()
+        P.flat[diag_rw] += W * (n * d_uniform if uniform else dt.sum())
         qe = qs[-1]
         ekf.q = qe / (math.sqrt(float(qe @ qe)) * (-1.0 if qe[0] < 0 else 1.0))
         ekf.n_samples += n
         # pending world-frame averages sum_k R_k a_k (and m_k): traces of one (9, 6) product
-        Y = (Rm[1:].T @ AM[i:j]).reshape(3, 18)
+        Y = (Rm[1:].T @ AM[i:j]).reshape(3, 18) @ TRACES  # (3, 2): columns acc, mag
         ca = acc_cnt[j] - acc_cnt[i]
         if ca:
-            ekf.acc_sum = ekf.acc_sum + Y[:, diag_acc].sum(axis=1)
+            ekf.acc_sum = ekf.acc_sum + Y[:, 0]
             ekf.acc_n += int(ca)
             ekf.acc_dev2 += float(acc_dev2[j] - acc_dev2[i])
         if use_mag:
             cm = mag_cnt[j] - mag_cnt[i]
             if cm:
-                ekf.mag_sum = ekf.mag_sum + Y[:, diag_mag].sum(axis=1)
+                ekf.mag_sum = ekf.mag_sum + Y[:, 1]
                 ekf.mag_n += int(cm)
         ekf.count += n
         quat[i:j] = qs[1:]
@@ -414,15 +419,12 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
             recorded[j - 1] = True
         i = j
     quat /= (np.sqrt((quat * quat).sum(axis=1)) * np.where(quat[:, 0] < 0, -1.0, 1.0))[:, None]
-    # forward-fill the per-update records
-    idx = np.maximum.accumulate(np.where(recorded, np.arange(N), 0))
-    rec = rec[idx]
-    sd = np.sqrt(np.clip(rec[:, :15], 0.0, None))
-    res["attitude_std"] = sd[:, :3]
-    res["D_std"] = sd[:, 3:12].reshape(N, 3, 3)
-    res["b_std"] = sd[:, 12:]
-    res["D"] = rec[:, 15:24].reshape(N, 3, 3)
-    res["b"] = rec[:, 24:]
+    # forward-fill the per-update records: gather each output once from the (few) recorded rows
+    rows = rec[recorded]
+    rows[:, :15] = np.sqrt(np.clip(rows[:, :15], 0.0, None))
+    pos = np.cumsum(recorded) - 1  # the record in force at each sample
+    for key, lo, hi in (("attitude_std", 0, 3), ("D_std", 3, 12), ("b_std", 12, 15), ("D", 15, 24), ("b", 24, 27)):
+        res[key] = np.ascontiguousarray(rows[:, lo:hi])[pos].reshape((N, 3, 3) if hi - lo == 9 else (N, 3))
     ekf._sync_x()
     ekf.x_post = ekf.x.copy()
     ekf.P_post = ekf.P.copy()
