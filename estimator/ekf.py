@@ -583,7 +583,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
                 nis = float(y @ inv_small(Ha @ Paa @ Ha.T + R) @ y)
                 ok = nis < self._chi2_3
                 last["attitude_reset"] = True
-            if ok:
+            if ok and self._acc_rejected_samples:
                 self._clear_rejected()
             last.update(acc_y=y, acc_nis=nis, acc_used=ok)
             self.n_updates["acc" if ok else "acc_rejected"] += 1
@@ -608,7 +608,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
                 if parts:  # the accelerometer part was computed before the turn: recompute it
                     parts[0] = acc_measurement(self.acc_sum, self.acc_n, self.noise)
                     first_SI = None
-            if ok:
+            if ok and self._mag_rejected_samples:
                 self._clear_rejected_mag()
             last.update(mag_y=y, mag_nis=nis, mag_used=ok)
             self.n_updates["mag" if ok else "mag_rejected"] += 1
