@@ -110,7 +110,9 @@ class EKFOptions:
     ``last`` and in the batch result, counted in ``n_updates["attitude_resets"]``; 0 disables it;
     recover_min_deg: the reset happens only when the world-frame specific force averaged over those rejected
     updates is more than this many degrees from "up" (linear acceleration averages out, a lost attitude
-    does not); recover_realign_deg: below this (degrees) the reset only re-opens the attitude covariance (to
+    does not), and not when the magnetometer passed its chi-square gate in most of those intervals (then the
+    attitude agrees with an independent sensor and the accelerometer is seeing sustained motion: on BROAD's
+    fast-translation trial the gated average was 50 deg from "up" while the attitude was within 1 deg); recover_realign_deg: below this (degrees) the reset only re-opens the attitude covariance (to
     twice the averaged error) and the regular gated updates correct it; above it the error is beyond the
     small-angle measurement model, and the attitude is first turned in closed form (:meth:`_lost_attitude`);
     the magnetometer has the same recovery for the heading (:meth:`_lost_heading`): after ``recover_after`` s of
@@ -610,6 +612,9 @@ class GyroCalEKF(ExtendedKalmanFilter):
                     first_SI = None
             if ok and self._mag_rejected_samples:
                 self._clear_rejected_mag()
+            if self._acc_rejected_samples:
+                self._rejected_mag_votes[0] += 1
+                self._rejected_mag_votes[1] += ok
             last.update(mag_y=y, mag_nis=nis, mag_used=ok)
             self.n_updates["mag" if ok else "mag_rejected"] += 1
             if ok:
@@ -662,6 +667,12 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self._rejected_counts[0] += self.acc_n
         self._rejected_counts[1] += self.mag_n
         if self._acc_rejected_samples < o.recover_after * self.rate:
+            return False
+        seen, agreed = self._rejected_mag_votes
+        if seen and 2 * agreed > seen:
+            # the magnetometer kept passing its chi-square gate meanwhile: the attitude is not lost, the
+            # accelerometer saw sustained motion, whose gated samples (the large ones dropped) do not average out
+            self._clear_rejected()
             return False
         f = self._rejected_sums[0] / self._rejected_counts[0]
         mag_n = self._rejected_counts[1]
@@ -767,6 +778,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self._mag_rejected_n = 0
 
     def _clear_rejected(self):
+        self._rejected_mag_votes = [0, 0]  # magnetometer intervals seen / accepted during the rejections
         self._acc_rejected_samples = 0
         self._rejected_sums = [np.zeros(3), np.zeros(3)]
         self._rejected_counts = [0, 0]
