@@ -102,17 +102,18 @@ class EKFOptions:
     constant ``jacobian_tau`` (s) so that the factor depends little on the sample's own noise, removes it at
     rest; it changes F by < 0.1 % for rates above ~0.1 rad/s per axis with the default noise at 100 Hz;
     0 disables it;
-    recover_after: s of consecutive accelerometer updates that pass the norm gate (at least half of their
-    samples) but fail the chi-square gate, after which the filter declares its attitude lost (a gyro fault
-    such as a spike or a stuck axis, which the gates cannot see, has moved it away from gravity) and re-opens
-    the attitude covariance to ``recover_std`` (rad, 1-sigma about each axis; the cross-covariance with D and b
+    recover_after: s of consecutive update intervals without an accepted accelerometer update (all samples
+    failed the norm gate, or the chi-square gate failed), after which the filter may declare its attitude lost
+    (a gyro fault such as a spike or a stuck axis, which the gates cannot see, has moved it away from gravity)
+    and re-opens the attitude covariance to ``recover_std`` (rad, 1-sigma about each axis; the cross-covariance with D and b
     is dropped) so that the current and following updates re-anchor it; flagged ``attitude_reset`` in
     ``last`` and in the batch result, counted in ``n_updates["attitude_resets"]``; 0 disables it;
-    recover_min_deg: the reset happens only when the world-frame specific force averaged over those rejected
-    updates is more than this many degrees from "up" (linear acceleration averages out, a lost attitude
-    does not), and not when the magnetometer passed its chi-square gate in most of those intervals (then the
-    attitude agrees with an independent sensor and the accelerometer is seeing sustained motion: on BROAD's
-    fast-translation trial the gated average was 50 deg from "up" while the attitude was within 1 deg); recover_realign_deg: below this (degrees) the reset only re-opens the attitude covariance (to
+    recover_min_deg: the reset happens only when the world-frame specific force of all the samples of those
+    intervals (gated or not: over seconds it averages to -g plus the change of velocity over the time, while
+    dropping the large samples biases it) is more than this many degrees from "up", and not when the
+    magnetometer passed its chi-square gate in most of those intervals (the attitude then agrees with an
+    independent sensor and the accelerometer is seeing sustained motion; on BROAD's fast-translation trial the
+    norm-gated average was 50 deg from "up" while the attitude was within 1 deg); recover_realign_deg: below this (degrees) the reset only re-opens the attitude covariance (to
     twice the averaged error) and the regular gated updates correct it; above it the error is beyond the
     small-angle measurement model, and the attitude is first turned in closed form (:meth:`_lost_attitude`);
     the magnetometer has the same recovery for the heading (:meth:`_lost_heading`): after ``recover_after`` s of
@@ -341,6 +342,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self.acc_sum = np.zeros(3)
         self.acc_n = 0
         self.acc_dev2 = 0.0  # sum of (|a_k| - g)^2 over the pending accelerometer samples
+        self.acc_all_sum = np.zeros(3)  # world-frame sum of all the interval's samples, gated or not (recovery)
         self.mag_sum = np.zeros(3)
         self.mag_n = 0
         self.last = {}  # outcome of the last update interval (innovations, NIS, flags)
@@ -532,9 +534,10 @@ class GyroCalEKF(ExtendedKalmanFilter):
         P[ATT, :] = G @ P[ATT, :]
         P[:, ATT] = P[:, ATT] @ G.T
         self.P = 0.5 * (P + P.T)
-        if self.acc_n or self.mag_n:
+        if self.count:
             Rd = quat_matrix(dq)
             self.acc_sum = Rd @ self.acc_sum
+            self.acc_all_sum = Rd @ self.acc_all_sum
             self.mag_sum = Rd @ self.mag_sum
         if sync:
             self._sync_x()
@@ -546,8 +549,10 @@ class GyroCalEKF(ExtendedKalmanFilter):
         Rq = quat_matrix(self.q)
         acc = np.asarray(acc, dtype=float)
         dev = math.sqrt(acc @ acc) - self.noise.gravity
+        f = Rq @ acc
+        self.acc_all_sum = self.acc_all_sum + f
         if abs(dev) < self.noise.acc_gate:
-            self.acc_sum = self.acc_sum + Rq @ acc
+            self.acc_sum = self.acc_sum + f
             self.acc_n += 1
             self.acc_dev2 += dev * dev
         if mag is not None and self.options.mag_mode != "off" and self.mag_ref is not None:
@@ -574,17 +579,20 @@ class GyroCalEKF(ExtendedKalmanFilter):
         if learning:  # first: it may turn the heading, which the accelerometer part must see
             self._learn_mag_ref()
         Paa = self.P[ATT, ATT]
+        ok = False
         if self.acc_n > 0:
             z, y, Ha, R = acc_measurement(self.acc_sum, self.acc_n, self.noise)
             SI_acc = inv_small(Ha @ Paa @ Ha.T + R)
             nis = float(y @ SI_acc @ y)
             ok = nis < self._chi2_3
-            if not ok and self._lost_attitude():
+        if not ok and self._lost_attitude():
+            last["attitude_reset"] = True
+            Paa = self.P[ATT, ATT]
+            if self.acc_n > 0:
                 z, y, Ha, R = acc_measurement(self.acc_sum, self.acc_n, self.noise)
-                Paa = self.P[ATT, ATT]
                 nis = float(y @ inv_small(Ha @ Paa @ Ha.T + R) @ y)
                 ok = nis < self._chi2_3
-                last["attitude_reset"] = True
+        if self.acc_n > 0:
             if ok and self._acc_rejected_samples:
                 self._clear_rejected()
             last.update(acc_y=y, acc_nis=nis, acc_used=ok)
@@ -625,6 +633,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self.acc_sum = np.zeros(3)
         self.acc_n = 0
         self.acc_dev2 = 0.0
+        self.acc_all_sum = np.zeros(3)
         self.mag_sum = np.zeros(3)
         self.mag_n = 0
         self.count = 0
@@ -647,11 +656,12 @@ class GyroCalEKF(ExtendedKalmanFilter):
         return (np.concatenate([z1, z2]), np.concatenate([y1, y2]), np.concatenate([H1, H2]), R), last
 
     def _lost_attitude(self):
-        """Count a chi-square rejection of a norm-gated accelerometer update; after ``recover_after`` s of them
-        decide whether the attitude is lost (see :class:`EKFOptions`) and if so return True.
+        """Count an update interval without an accepted accelerometer update (every sample failed the norm gate,
+        or the chi-square gate failed); after ``recover_after`` s of them decide whether the attitude is lost
+        (see :class:`EKFOptions`) and if so return True.
 
-        Over those seconds the world-frame specific force (and field) of the rejected intervals is averaged:
-        linear acceleration averages out, an attitude error does not.  When that average is more than
+        Over those seconds the world-frame specific force of all the rejected intervals' samples (and the
+        norm-gated field) is averaged: linear acceleration averages out, an attitude error does not.  When that average is more than
         ``recover_min_deg`` from "up", the error is too large for the small-angle measurement model, so it is
         corrected in closed form: the nominal attitude is turned (in NED) by the rotation that takes the
         averaged specific force onto "up" and, with magnetometer samples, about "down" by the angle from the
@@ -659,12 +669,14 @@ class GyroCalEKF(ExtendedKalmanFilter):
         attitude covariance re-opened to ``recover_std`` (rad, cross terms dropped).
         """
         o = self.options
-        if o.recover_after <= 0 or self.acc_n < max(1, self.count // 2):
+        if o.recover_after <= 0:
             return False
         self._acc_rejected_samples += self.count
-        self._rejected_sums[0] += self.acc_sum
+        # all samples, not only the norm-gated ones: over seconds the world-frame specific force of *all* of
+        # them averages to -g + (change of velocity) / time, while dropping the large ones biases it
+        self._rejected_sums[0] += self.acc_all_sum
         self._rejected_sums[1] += self.mag_sum
-        self._rejected_counts[0] += self.acc_n
+        self._rejected_counts[0] += self.count
         self._rejected_counts[1] += self.mag_n
         if self._acc_rejected_samples < o.recover_after * self.rate:
             return False
@@ -702,6 +714,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self.q = quat_mul(dq, self.q)
         Rc = quat_matrix(dq)
         self.acc_sum = Rc @ self.acc_sum
+        self.acc_all_sum = Rc @ self.acc_all_sum
         self.mag_sum = Rc @ self.mag_sum
         self.P[ATT, ATT] = o.recover_std**2 * np.eye(3)
         self._sync_x()
@@ -730,6 +743,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self.q = quat_mul(dq, self.q)
         Rz = quat_matrix(dq)
         self.acc_sum = Rz @ self.acc_sum
+        self.acc_all_sum = Rz @ self.acc_all_sum
         self.mag_sum = Rz @ self.mag_sum
         self.P[ATT, :] = Rz @ self.P[ATT, :]
         self.P[:, ATT] = self.P[:, ATT] @ Rz.T

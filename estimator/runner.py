@@ -204,11 +204,12 @@ def _bilinear_tables():
 
 
 _QMUL, _QMAT = _bilinear_tables()
-#: ``(R^T A).reshape(3, 18) @ TRACES`` sums ``R_k a_k`` (column 0) and ``R_k m_k`` (column 1) over a block, for
-#: ``R`` the (n, 9) row-major rotation matrices and ``A`` the (n, 6) gated accelerometer and magnetometer samples
-TRACES = np.zeros((18, 2))
-TRACES[[0, 7, 14], 0] = 1.0
-TRACES[[3, 10, 17], 1] = 1.0
+#: ``(R^T A).reshape(3, 27) @ TRACES`` sums ``R_k a_k`` (column 0), ``R_k m_k`` (column 1) and ``R_k a_k`` over
+#: all samples (column 2) over a block, for ``R`` the (n, 9) row-major rotation matrices and ``A`` the (n, 9)
+#: gated accelerometer, gated magnetometer and ungated accelerometer samples
+TRACES = np.zeros((27, 3))
+for _c in range(3):
+    TRACES[[3 * _c, 3 * _c + 10, 3 * _c + 20], _c] = 1.0
 #: ``(q @ _QLEFT).reshape(4, 4) = L^T`` with ``L`` the matrix of ``c -> q ⊗ c`` (so row vectors: ``c @ L^T``)
 _QLEFT = _QMUL.reshape(4, 16)  # rows j of _QMUL (the left factor), columns (k, i)
 
@@ -297,13 +298,13 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
     acc_z = np.where(acc_ok[:, None], acc, 0.0)
     acc_cnt = np.concatenate([[0], np.cumsum(acc_ok)])
     use_mag = use_mag and ekf.mag_ref is not None
-    AM = np.concatenate([acc_z, np.zeros_like(acc_z)], axis=1)  # (N, 6): gated acc, gated mag
+    AM = np.concatenate([acc_z, np.zeros_like(acc_z), acc], axis=1)  # (N, 9): gated acc, gated mag, all acc
 
     def gate_mag():
         """Norm gate of the magnetometer against the current |mag_ref| (again when the reference is set)."""
         mref = math.sqrt(float(ekf.mag_ref @ ekf.mag_ref))
         mag_ok = np.abs(np.linalg.norm(mag, axis=1) - mref) < noise.mag_gate_rel * mref
-        AM[:, 3:] = np.where(mag_ok[:, None], mag, 0.0)
+        AM[:, 3:6] = np.where(mag_ok[:, None], mag, 0.0)
         return np.concatenate([[0], np.cumsum(mag_ok)])
 
     if use_mag:
@@ -390,7 +391,8 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
         ekf.q = qe / (math.sqrt(float(qe @ qe)) * (-1.0 if qe[0] < 0 else 1.0))
         ekf.n_samples += n
         # pending world-frame averages sum_k R_k a_k (and m_k): traces of one (9, 6) product
-        Y = (Rm[1:].T @ AM[i:j]).reshape(3, 18) @ TRACES  # (3, 2): columns acc, mag
+        Y = (Rm[1:].T @ AM[i:j]).reshape(3, 27) @ TRACES  # (3, 3): columns gated acc, gated mag, all acc
+        ekf.acc_all_sum = ekf.acc_all_sum + Y[:, 2]
         ca = acc_cnt[j] - acc_cnt[i]
         if ca:
             ekf.acc_sum = ekf.acc_sum + Y[:, 0]

@@ -333,3 +333,34 @@ def test_broad_magnet_trial_heading_mode(magnet):
     res_nodip, _ = _broad_run(magnet, "heading", mag_dip_tol_deg=None)  # measured: 36 deg, 15 % used
     _, head_nodip = _broad_errors(magnet, res_nodip)
     assert float(np.sqrt(np.mean(head_nodip**2))) > 20.0
+
+
+@pytest.mark.parametrize("mag_mode, acc_motion, incl_bound, head_bound", [("field", 0.3, 3.0, 3.0),
+                                                                         ("off", 0.1, 5.0, None)])
+def test_broad_fast_translation_does_not_reset_a_good_attitude(mag_mode, acc_motion, incl_bound, head_bound):
+    """BROAD trial 16 (40 s of hand-held shaking, up to 9 g; 45 s cut): the accelerometer is rejected for
+    long stretches, yet the attitude is fine, so the recovery must not fire.  With the magnetometer, which
+    keeps agreeing, no reset at all; inclination max 2.3 deg, heading RMS 1.9 deg measured.  Without it (6D),
+    the recovery judges by the average of all samples (the norm-gated ones alone were 50 deg from "up"):
+    inclination max 3.6 deg measured; it was 81 deg when a reset realigned to the gated average."""
+    from initcal.readers.broad import read_broad
+
+    log = read_broad(os.path.join(DATA, "16_undisturbed_fast_translation_B_cut.hdf5"))
+    rate = log.rate
+    rest = slice(0, int(3 * rate))
+    noise = NoiseConfig(gyro_noise=float(np.mean(log.gyro[rest].std(axis=0))) / np.sqrt(rate),
+                        acc_noise=float(np.mean(log.acc[rest].std(axis=0))),
+                        mag_noise=float(np.mean(log.mag[rest].std(axis=0))), acc_motion=acc_motion, acc_gate=5.0,
+                        mag_disturbance=1.5)
+    ekf = GyroCalEKF(GyroCalibration(np.eye(3), np.zeros(3), np.diag([1e-10] * 9 + [1e-4] * 3)), noise, rate=rate,
+                     mag_mode=mag_mode)
+    res = ekf.run(log)
+    mv = log.truth["movement"] & res["update"]
+    assert res["acc_used"][mv].mean() < 0.3  # the accelerometer is mostly rejected in the motion
+    if mag_mode == "field":
+        assert ekf.n_updates["attitude_resets"] == 0
+    incl, head = _broad_errors(log, res)
+    assert incl.max() < incl_bound
+    if head_bound is not None:
+        assert float(np.sqrt(np.mean(head**2))) < head_bound
+
