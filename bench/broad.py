@@ -70,7 +70,7 @@ def errors(q_est, q_truth, movement, remove_heading=False):
 
 
 def run_trial(path, mag_mode="field", acc_motion=0.3, update_rate=10.0, mag_disturbance=1.5, acc_gate=5.0,
-              matrix_prior=0.005, matrix_learn_acc=0.2, smoother=True):
+              matrix_prior=0.005, matrix_learn_acc=0.2, smoother=True, chi2_gate=0.999, vqf_too=True):
     import h5py
     import vqf
 
@@ -93,6 +93,7 @@ def run_trial(path, mag_mode="field", acc_motion=0.3, update_rate=10.0, mag_dist
         acc_motion=acc_motion,
         mag_disturbance=mag_disturbance,
         acc_gate=acc_gate,
+        chi2_gate=chi2_gate,
     )
     t = np.arange(len(gyr)) / rate
     log = type("Log", (), {"t": t, "gyro": gyr, "acc": acc, "mag": mag})()
@@ -120,6 +121,8 @@ def run_trial(path, mag_mode="field", acc_motion=0.3, update_rate=10.0, mag_dist
         sm = smooth(ImuLog(t, gyr, acc, mag), start, noise, attitude_init=ekf_db[0], linearize_about=ekf_db[1])
         q = qt.multiply(Q_ENU_NED, sm.quat)
         out[name] = errors(q, truth, movement), errors(q, truth, movement, remove_heading=True)
+    if not vqf_too:
+        return out
     q_off = vqf.offlineVQF(gyr, acc, mag, 1.0 / rate)["quat9D"]
     out["offline VQF"] = errors(q_off, truth, movement), errors(q_off, truth, movement, remove_heading=True)
     q_vqf = vqf.VQF(1.0 / rate).updateBatch(gyr, acc, mag)["quat9D"]
@@ -128,6 +131,22 @@ def run_trial(path, mag_mode="field", acc_motion=0.3, update_rate=10.0, mag_dist
 
 
 NAMES = ("EKF D,b", "EKF b only", "smoother", "smoother b only", "VQF", "offline VQF")
+
+
+def grid(a, mla):
+    """The sensitivity of the chosen settings: mean total RMSE of both EKF settings per neighbour."""
+    files = sorted(glob.glob(os.path.join(DATA, "*.hdf5")))
+    print(f"BROAD, {len(files)} trials, EKF only; mean total RMSE (deg), all trials and trials 02-25; D prior "
+          f"{a.matrix_prior:g}, matrix_learn_acc {mla}, acc_gate {a.acc_gate} m/s^2 (VQF: 2.63 and 1.37)")
+    print(f"{'chi2 gate':>10s} {'acc_motion':>10s} {'EKF D,b':>14s} {'EKF b only':>14s}")
+    for gate in (0.99, 0.999, 0.9999):
+        for am in (0.2, 0.3, 0.5):
+            r = [run_trial(f, a.mag, am, a.update_rate, a.mag_disturbance, a.acc_gate, a.matrix_prior, mla,
+                           False, gate, vqf_too=False) for f in files]
+            m = {n: np.array([x[n][0][0] for x in r]) for n in ("EKF D,b", "EKF b only")}
+            print(f"{gate:10g} {am:10g} " + " ".join(f"{v.mean():6.2f} {v[:4].mean():6.2f} " for v in m.values()),
+                  flush=True)
+    return 0
 
 
 def main(argv=None):
@@ -140,8 +159,13 @@ def main(argv=None):
     ap.add_argument("--matrix-prior", type=float, default=0.005, help="1-sigma per entry of D, unitless")
     ap.add_argument("--matrix-learn-acc", type=float, default=0.2, help="m/s^2; <= 0: learn D in every interval")
     ap.add_argument("--no-smoother", action="store_true")
+    ap.add_argument("--grid", action="store_true",
+                    help="instead: the EKF's mean total RMSE over a 3 x 3 neighbourhood of the settings "
+                         "(chi-square gate 0.99/0.999/0.9999 x acc_motion 0.2/0.3/0.5 m/s^2)")
     a = ap.parse_args(argv)
     mla = a.matrix_learn_acc if a.matrix_learn_acc > 0 else None
+    if a.grid:
+        return grid(a, mla)
     files = sorted(glob.glob(os.path.join(DATA, "*.hdf5")))
     print(f"BROAD, {len(files)} trials; EKF mag mode {a.mag}, acc_motion {a.acc_motion} m/s^2, acc_gate "
           f"{a.acc_gate} m/s^2, mag_disturbance {a.mag_disturbance} uT, updates {a.update_rate:g} Hz, "
