@@ -102,25 +102,25 @@ class EKFOptions:
     constant ``jacobian_tau`` (s) so that the factor depends little on the sample's own noise, removes it at
     rest; it changes F by < 0.1 % for rates above ~0.1 rad/s per axis with the default noise at 100 Hz;
     0 disables it;
-    recover_after: s of consecutive update intervals without an accepted accelerometer update (all samples
-    failed the norm gate, or the chi-square gate failed), after which the filter may declare its attitude lost
-    (a gyro fault such as a spike or a stuck axis, which the gates cannot see, has moved it away from gravity)
-    and re-opens the attitude covariance to ``recover_std`` (rad, 1-sigma about each axis; the cross-covariance with D and b
-    is dropped) so that the current and following updates re-anchor it; flagged ``attitude_reset`` in
-    ``last`` and in the batch result, counted in ``n_updates["attitude_resets"]``; 0 disables it;
-    recover_min_deg: the reset happens only when the world-frame specific force of all the samples of those
-    intervals (gated or not: over seconds it averages to -g plus the change of velocity over the time, while
-    dropping the large samples biases it) is more than this many degrees from "up", and not when the
-    magnetometer passed its chi-square gate in most of those intervals (the attitude then agrees with an
-    independent sensor and the accelerometer is seeing sustained motion; on BROAD's fast-translation trial the
-    norm-gated average was 50 deg from "up" while the attitude was within 1 deg); recover_realign_deg: below this (degrees) the reset only re-opens the attitude covariance (to
-    twice the averaged error) and the regular gated updates correct it; above it the error is beyond the
-    small-angle measurement model, and the attitude is first turned in closed form (:meth:`_lost_attitude`);
-    the magnetometer has the same recovery for the heading (:meth:`_lost_heading`): after ``recover_after`` s of
-    magnetometer updates that pass the norm gate but fail the chi-square gate, with the field averaged over
-    them within ``mag_dip_tol_deg`` of the reference's dip (so the field itself is the undisturbed one and
-    the filter's heading is what is wrong, e.g. after a long disturbance during which the gyro alone carried
-    the heading), the heading is turned onto it and its variance re-opened; 0 disables both recoveries;
+    recover_after: s of consecutive update intervals without an accepted accelerometer update (all samples failed
+    the norm gate, or the chi-square gate failed), after which the filter may declare its attitude lost (a gyro
+    fault such as a spike or a stuck axis, which the gates cannot see, has moved it away from gravity) and re-opens
+    the attitude covariance to ``recover_std`` (rad, 1-sigma about each axis; the cross-covariance with D and b is
+    dropped) so that the current and following updates re-anchor it; flagged ``attitude_reset`` in ``last`` and in
+    the batch result, counted in ``n_updates["attitude_resets"]``; 0 disables it; recover_min_deg: the reset happens
+    only when the world-frame specific force of all the samples of those intervals (gated or not: over seconds it
+    averages to -g plus the change of velocity over the time, while dropping the large samples biases it) is more
+    than this many degrees from "up", and not when the magnetometer passed its chi-square gate in most of those
+    intervals (the attitude then agrees with an independent sensor and the accelerometer is seeing sustained motion;
+    on BROAD's fast-translation trial the norm-gated average was 50 deg from "up" while the attitude was within 1
+    deg); recover_realign_deg: below this (degrees) the reset only re-opens the attitude covariance (to twice the
+    averaged error) and the regular gated updates correct it; above it the error is beyond the small-angle
+    measurement model, and the attitude is first turned in closed form (:meth:`_lost_attitude`); the magnetometer
+    has the same recovery for the heading (:meth:`_lost_heading`): after ``recover_after`` s of magnetometer updates
+    that pass the norm gate but fail the chi-square gate, with the field averaged over them within
+    ``mag_dip_tol_deg`` of the reference's dip (so the field itself is the undisturbed one and the filter's heading
+    is what is wrong, e.g. after a long disturbance during which the gyro alone carried the heading), the heading is
+    turned onto it and its variance re-opened; 0 disables both recoveries;
     mag_ref_time: s; when ``mag_ref`` is None the reference field is the mean world-frame field over the
     magnetometer samples of the first ``mag_ref_time`` seconds (while the accelerometer levels the
     attitude; no magnetometer update meanwhile), then turned about "down" so that its horizontal part points
@@ -661,12 +661,14 @@ class GyroCalEKF(ExtendedKalmanFilter):
         (see :class:`EKFOptions`) and if so return True.
 
         Over those seconds the world-frame specific force of all the rejected intervals' samples (and the
-        norm-gated field) is averaged: linear acceleration averages out, an attitude error does not.  When that average is more than
-        ``recover_min_deg`` from "up", the error is too large for the small-angle measurement model, so it is
-        corrected in closed form: the nominal attitude is turned (in NED) by the rotation that takes the
-        averaged specific force onto "up" and, with magnetometer samples, about "down" by the angle from the
-        horizontal of the averaged field to that of ``mag_ref``; the pending averages are turned with it and the
-        attitude covariance re-opened to ``recover_std`` (rad, cross terms dropped).
+        norm-gated field) is averaged: linear acceleration averages out, an attitude error does not.  No reset
+        when the magnetometer kept agreeing or the average is within ``recover_min_deg`` of "up"; within
+        ``recover_realign_deg`` the attitude covariance is re-opened (to twice the angle) for the regular updates;
+        beyond it the error is too large for the small-angle measurement model and is corrected in closed form:
+        the nominal attitude is turned (in NED) by the rotation that takes the averaged specific force onto "up"
+        and, with magnetometer samples, about "down" by the angle from the horizontal of the averaged field to
+        that of ``mag_ref``; the pending averages are turned with it and the attitude covariance re-opened to
+        ``recover_std`` (rad, cross terms dropped).
         """
         o = self.options
         if o.recover_after <= 0:
