@@ -21,8 +21,8 @@ to 1e-6 relative, identical gating decisions):
   rad^2 per step, 1e-9 of the attitude variance) is left out, the one difference from the reference path.
   So ``P_n = Phi P_0 Phi^T + Q_n`` costs a handful of 3x12 products.  The measurement updates touch only the
   attitude columns of H (``H = [Ha, 0]``), so ``P H^T = P[:, :3] Ha^T`` and the Joseph form is applied in its
-  expanded form ``P - K H P - (K H P)^T + K S K^T`` (valid for any gain); a stacked accelerometer +
-  magnetometer measurement is applied as two sequential 3-row updates (exactly the joint one).  Uniform time
+  expanded form ``P - K H P - (K H P)^T + K S K^T`` (valid for any gain, so also for the consider update of D);
+  a stacked accelerometer + magnetometer measurement is applied jointly with one inverse of its S.  Uniform time
   stamps (to 1e-9 relative) use cached weights for the rate smoothing of :func:`estimator.ekf.jacobian_weight`.
 
 The result (:class:`EKFResult`) holds, per sample: the attitude after that sample, D and b, their 1-sigma
