@@ -473,7 +473,9 @@ NB03 = [
 
     **Updates** (at `EKFOptions.update_rate`; the samples of an update interval averaged in the world frame): the accelerometer, $y = \bar f_w - (0,0,-g)$,
     $H = [[v]_\times, 0, 0]$, gated by $|\,|a| - g\,|$ and a χ² test on the innovation; the magnetometer
-    likewise against the reference field. Joseph form, then the reset $q \leftarrow \exp(\hat\varepsilon)\otimes q$.
+    likewise against the reference field (gated by $|m|$, the field's dip and the χ² test). Joseph form, then the
+    reset $q \leftarrow \exp(\hat\varepsilon)\otimes q$. On real hand-held logs `EKFOptions.matrix_learn_acc`
+    lets only the quiet intervals change $D$ (zero gain rows for $D$ elsewhere: a Schmidt "consider" update).
 
     A filter is only useful if its covariance tells the truth: the errors should stay inside the ±3σ bands, and
     the normalised estimation error squared (NEES, $\delta^\top P^{-1}\delta$) should average the state
