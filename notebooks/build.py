@@ -403,6 +403,28 @@ NB02 = [
     axes[0].legend(fontsize=8); plt.tight_layout(); plt.show()
     '''),
     md(r"""
+    ## Figs. 4 and 5: the size of the errors being calibrated
+
+    The cross-product equations are linear in the 12 unknowns, so the size of the distortion-matrix error $s_D$
+    should not change the matrix error at all, and the size of the bias $s_b$ should not change the *absolute*
+    bias error: the relative error $e_b$ then falls as $1/s_b$. Fong's method is nonlinear but starts from
+    the nominal calibration; within these ranges it should behave the same.
+    """),
+    code(r'''
+    fig4 = run("fig4", SWEEP, FONG_SWEEP, methods if FULL else methods[:2])
+    fig5 = run("fig5", SWEEP, FONG_SWEEP, methods if FULL else methods[:2])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, rows, key, metric in ((axes[0], fig4, "fig4", "e_D"), (axes[1], fig5, "fig5", "e_b")):
+        xs = np.array([x for x, _ in rows])
+        for m, style in zip(methods, ("o-", "s-", "^--")):
+            if m in rows[0][1].methods:
+                ax.loglog(xs, 100 * median(rows, m, metric), style, label=paper.LABELS[m])
+        ax.set_xlabel(EXP[key][1]); ax.set_ylabel(f"median {metric}, %"); ax.set_title(EXP[key][0], fontsize=9)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[1].loglog(xs, 100 * median(fig5, "cp-paper", "e_b")[0] * xs[0] / xs, "k:", label="1 / sb")
+    axes[1].legend(fontsize=8); plt.tight_layout(); plt.show()
+    '''),
+    md(r"""
     ## What agrees with the paper and what does not
 
     Computed from the tables above (at the small CI size the Fong numbers rest on one or two samples; run with
@@ -429,7 +451,8 @@ NB02 = [
 
     What must hold at any size: 360° refused by every method; at 90° the paper-form CP error at the level of
     the independent re-implementation (~0.4 %, `../shared/notes/method.md` section 7) and FM statistically the
-    same on the same samples; the rest windows better than single samples; errors growing with each noise.
+    same on the same samples; the rest windows better than single samples; errors growing with each noise; the
+    matrix error independent of $s_D$ and the absolute bias error independent of $s_b$.
     """),
     code(r'''
     r90, r360 = table2[0][1], table2[-1][1]
@@ -445,6 +468,12 @@ NB02 = [
         for m in ms:
             e = median(rows, m)
             assert e[-1] > 3 * e[0], (m, e)   # each noise alone: errors grow with it
+    sb = np.array([x for x, _ in fig5])
+    for m in ("cp-paper", "cp-rest"):
+        eD = median(fig4, m)               # the same noise draws at every sD: linear equations, the same error
+        assert np.all(np.abs(eD / eD[0] - 1) < 0.25), (m, eD)
+        abs_b = median(fig5, m, "e_b") * sb  # relative error times the bias size: about constant
+        assert np.all(np.abs(np.log(abs_b / abs_b[0])) < np.log(2.0)), (m, abs_b)
     print(f"CHECK PASSED: 360 deg refused by all; CP paper form median e_D {100 * cp.round(4)} % (24, 36 rotations), "
           f"FM/CP on the same samples {np.round(fm / cp_same, 2)}; rest windows {100 * median(table1, 'cp-rest').round(4)} %")
     '''),
