@@ -35,6 +35,8 @@ class _Batch:
         self.r1 = np.zeros((n, 3))
         self.r2 = np.zeros((n, 3))
         self.sig_end = np.zeros(n)
+        self.T = np.zeros(n)  # duration of each rotation, s
+        self.h = np.zeros(n)  # its median sample step, s
         for j, rot in enumerate(rotations):
             k = rot.stop - rot.start
             self.raw[j, : k + 1] = log.gyro[rot.start : rot.stop + 1]
@@ -43,6 +45,8 @@ class _Batch:
             r1, n1, r2, n2 = end_points(r, rot, use_rest, margin)
             self.r1[j], self.r2[j] = r1, r2
             self.sig_end[j] = np.sqrt(1 / n1 + 1 / n2)
+            self.T[j] = log.t[rot.stop] - log.t[rot.start]
+            self.h[j] = np.median(self.dt[j, :k])
 
     def propagate(self, M, c):
         w = self.raw @ M.T + c
@@ -89,16 +93,19 @@ def calibrate(log: ImuLog, config: CrossProductConfig | None = None, segmentatio
         all_rest = np.concatenate([log.gyro[a : b + 1] for a, b in seg.rests])
         theta0 = np.concatenate([M0.ravel(), -M0 @ all_rest.mean(axis=0)])
 
-    # weights: end-point noise of each reference, and the gyro noise (rad/s) for the bias equations
+    # weights: the end-point misfit of each rotation carries the reference's noise at both end points and the
+    # gyro noise integrated over the rotation (per-sample std sig_w, rad/s: variance sig_w^2 T h, as in CP's
+    # integral rows); the bias equations carry the gyro noise alone
     sig_w = max(gyro_noise / cfg.nominal_scale, 1e-4 * max(ref_noise.values(), default=0.0), 1e-12)  # as CP
+    weights = {name: (1.0 / np.sqrt(max(ref_noise[name], 1e-12) ** 2 * b.sig_end**2 + sig_w**2 * b.T * b.h)
+                      if cfg.weighted else np.ones(len(b.r2))) for name, b in batches.items()}
 
     def residuals(theta):
         M, c = theta[:9].reshape(3, 3), theta[9:]
         parts = []
         for name, b in batches.items():
             e = b.propagate(M, c) - b.r2
-            w = 1.0 / (max(ref_noise[name], 1e-12) * b.sig_end) if cfg.weighted else np.ones(len(e))
-            parts.append((e * w[:, None]).ravel())
+            parts.append((e * weights[name][:, None]).ravel())
         for rows, n in rest_eq:
             w = np.sqrt(n) / sig_w if cfg.weighted else 1.0
             parts.append(w * (rows @ theta))
