@@ -21,10 +21,11 @@ over heading mode likewise.  With a 1 % prior the D-refining filter's mean is wo
 
 Also the batch smoother (:func:`estimator.smoother.smooth`, same noise settings and priors, initialised from the
 "EKF D,b" run; "smoother b only" holds D at I) and VQF's offline mode (``vqf.offlineVQF``); ``--no-smoother``
-skips the smoother (it takes most of the run time).
+skips the smoother (it takes most of the run time).  ``--grid`` prints instead the EKF's mean total RMSE over a
+3 x 3 neighbourhood of the settings (chi-square gate x acc_motion), the sensitivity of the result.
 
     python bench/broad.py [--mag field|heading] [--acc-motion 0.3] [--mag-disturbance 1.5] [--acc-gate 5]
-                          [--matrix-prior 0.005] [--matrix-learn-acc 0.2] [--no-smoother]
+                          [--matrix-prior 0.005] [--matrix-learn-acc 0.2] [--no-smoother] [--grid]
 """
 from __future__ import annotations
 
