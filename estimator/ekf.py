@@ -122,10 +122,10 @@ class EKFOptions:
     is what is wrong, e.g. after a long disturbance during which the gyro alone carried the heading), the heading is
     turned onto it and its variance re-opened; 0 disables both recoveries;
     mag_ref_time: s; when ``mag_ref`` is None the reference field is the mean world-frame field over the
-    magnetometer samples of the first ``mag_ref_time`` seconds (while the accelerometer levels the
-    attitude; no magnetometer update meanwhile), then turned about "down" so that its horizontal part points
-    north (the attitude is turned with it); one noisy sample would put its noise into the dip, which the
-    field update then imposes on the tilt.  0: the field of the first sample;
+    magnetometer samples of the first ``mag_ref_time`` seconds within ``mag_gate_rel`` of their median norm (while
+    the accelerometer levels the attitude; no magnetometer update meanwhile), then turned about "down" so that its
+    horizontal part points north (the attitude is turned with it); one noisy sample would put its noise into the
+    dip, which the field update then imposes on the tilt.  0: the field of the first sample;
     matrix_learn_acc: m/s^2 or None; when set, an update interval may change D only if it is quiet: at least
     half of its samples passed the accelerometer's norm gate and their RMS of ``|a_k| - g`` is below this.
     Elsewhere the update is a Schmidt "consider" update of D: its gain rows for D are zero (``K[3:12] = 0``),
@@ -353,8 +353,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self._clear_rejected_mag()
         self.hold_matrix = False  # the last update interval may not change D (matrix_learn_acc)
         self._mag_ref_left = 0  # samples still to average into the reference field (mag_ref_time)
-        self._mag_ref_sum = np.zeros(3)
-        self._mag_ref_n = 0
+        self._mag_ref_samples = []  # their world-frame fields, (k, 3) arrays, every sample (no norm gate yet)
         self.mag_ref_changed = False  # set when the averaged reference replaced the provisional one
         self._sync_x()
         self.x_prior = self.x.copy()
@@ -557,6 +556,8 @@ class GyroCalEKF(ExtendedKalmanFilter):
             self.acc_dev2 += dev * dev
         if mag is not None and self.options.mag_mode != "off" and self.mag_ref is not None:
             mag = np.asarray(mag, dtype=float)
+            if self._mag_ref_left > 0:
+                self._mag_ref_samples.append((Rq @ mag)[None])
             ref = math.sqrt(self.mag_ref @ self.mag_ref)
             if abs(math.sqrt(mag @ mag) - ref) < self.noise.mag_gate_rel * ref:
                 self.mag_sum = self.mag_sum + Rq @ mag
@@ -723,17 +724,20 @@ class GyroCalEKF(ExtendedKalmanFilter):
         return True
 
     def _learn_mag_ref(self):
-        """Add the interval's world-frame field to the reference average (:class:`EKFOptions` ``mag_ref_time``);
-        when the time is up, set ``mag_ref`` to the average turned to magnetic north and turn the attitude,
-        the pending sums and the attitude covariance with it."""
-        self._mag_ref_sum = self._mag_ref_sum + self.mag_sum
-        self._mag_ref_n += self.mag_n
+        """Count the interval into the reference's averaging time (:class:`EKFOptions` ``mag_ref_time``); when
+        it is up, set ``mag_ref`` to the mean world-frame field of the samples within ``mag_gate_rel`` of their
+        median norm (the provisional one-sample reference may itself be an outlier, so it gates nothing here),
+        turned to magnetic north, and turn the attitude, the pending sums and the attitude covariance with it."""
         self._mag_ref_left -= self.count
-        if self._mag_ref_left > 0 or self._mag_ref_n == 0:  # time not up, or no sample passed the norm gate yet
+        if self._mag_ref_left > 0 or not self._mag_ref_samples:
             self._mag_ref_left = max(self._mag_ref_left, 1)
             return
         self._mag_ref_left = 0
-        m = self._mag_ref_sum / self._mag_ref_n
+        fields = np.concatenate(self._mag_ref_samples)
+        self._mag_ref_samples = []
+        norms = np.linalg.norm(fields, axis=1)
+        med = float(np.median(norms))
+        m = fields[np.abs(norms - med) <= self.noise.mag_gate_rel * med].mean(axis=0)
         self._turn_heading(-math.atan2(m[1], m[0]))
         self.mag_ref = np.array([math.hypot(m[0], m[1]), 0.0, m[2]])
         self.mag_ref_changed = True

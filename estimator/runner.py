@@ -391,6 +391,8 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
         ekf.q = qe / (math.sqrt(float(qe @ qe)) * (-1.0 if qe[0] < 0 else 1.0))
         ekf.n_samples += n
         # pending world-frame averages sum_k R_k a_k (and m_k): traces of one (9, 6) product
+        if use_mag and ekf._mag_ref_left > 0:  # every sample's world-frame field, for the reference (ekf)
+            ekf._mag_ref_samples.append(np.einsum("nab,nb->na", Rm[1:].reshape(n, 3, 3), mag[i:j]))
         Y = (Rm[1:].T @ AM[i:j]).reshape(3, 27) @ TRACES  # (3, 3): columns gated acc, gated mag, all acc
         ekf.acc_all_sum = ekf.acc_all_sum + Y[:, 2]
         ca = acc_cnt[j] - acc_cnt[i]

@@ -133,6 +133,21 @@ def _heading_jump_under_disturbance(flight, jump_deg=60.0):
     return log
 
 
+@pytest.mark.parametrize("reference", [False, True])
+def test_an_outlier_first_magnetometer_sample_does_not_disable_the_magnetometer(flight, reference):
+    """Without a given ``mag_ref`` the reference field is learnt over the first second; a first sample 200 uT off
+    (a spike) used to become the reference, so every later sample failed the norm gate and the magnetometer was
+    silently unused for the whole run.  Now the reference is the average of the samples near their median norm:
+    mag_used > 95 %, the reference within 0.5 uT of the field's horizontal and vertical parts, both paths."""
+    log = copy.deepcopy(flight.slice(0, 3000))
+    log.mag[0] += 200.0
+    ekf = GyroCalEKF(None, NoiseConfig(), rate=RATE)
+    res = ekf.run(log, reference=reference)
+    assert res["mag_used"][res["update"]].mean() > 0.95
+    f = sim.FIELD_NED
+    np.testing.assert_allclose(ekf.mag_ref, [np.hypot(f[0], f[1]), 0.0, f[2]], atol=0.5)
+
+
 def test_heading_recovers_after_a_disturbance(flight):
     """A heading error carried through a magnetic disturbance: when the field comes back the chi-square gate
     rejects it (the filter's heading variance is small), for ``recover_after`` = 10 s; then the field, which
