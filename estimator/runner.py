@@ -131,12 +131,39 @@ def _record_last(res, k, last):
         res["mag_used"][k] = last["mag_used"]
 
 
+#: samples among which a batch run picks the one to initialise from
+INIT_SAMPLES = 5
+
+
+def _initialize(ekf, acc, mag):
+    """Start a batch run: :meth:`GyroCalEKF.initialize` from the first of the first ``INIT_SAMPLES`` samples
+    whose |a| passes the accelerometer's norm gate and whose |m| is within ``mag_gate_rel`` of their median
+    (sample 0 when none is): a first sample 5 m/s^2 off put the attitude 80 deg off for the ``recover_after``
+    seconds until the recovery re-anchored it.  A later sample's attitude differs from sample 0's by at most
+    four samples' rotation."""
+    m = min(len(acc), INIT_SAMPLES)
+    noise = ekf.noise
+    ok = np.abs(np.linalg.norm(acc[:m], axis=1) - noise.gravity) < noise.acc_gate
+    if mag is not None:
+        mn = np.linalg.norm(mag[:m], axis=1)
+        ok &= np.abs(mn - np.median(mn)) <= noise.mag_gate_rel * np.median(mn)
+    k = int(np.argmax(ok)) if ok.any() else 0
+    ekf.initialize(acc[k], None if mag is None else mag[k])
+
+
 def run_reference(ekf, t, gyro, acc, mag=None) -> EKFResult:
     """Per-sample loop over :meth:`GyroCalEKF.step` (the pure-Python reference path)."""
     t, gyro, acc, mag = _check(t, gyro, acc, mag)
     res = _allocate(t)
     dts = np.diff(t, prepend=t[0] - 1.0 / ekf.rate)
+    fresh = len(t) > 0 and not ekf.initialized
+    if fresh:
+        _initialize(ekf, acc, mag if ekf.options.mag_mode != "off" else None)
     for k in range(len(t)):
+        if k == 0 and fresh:  # the sample that initialised the filter: nothing to predict
+            res["quat"][0] = ekf.q
+            _record_state(res, 0, ekf)
+            continue
         closed = ekf.step(gyro[k], acc[k], None if mag is None else mag[k], dts[k])
         res["quat"][k] = ekf.q
         if closed or k == 0:
@@ -277,7 +304,7 @@ def run_fast(ekf, t, gyro, acc, mag=None) -> EKFResult:
     use_mag = mag is not None and ekf.options.mag_mode != "off"
     start = 0
     if not ekf.initialized:
-        ekf.initialize(acc[0], mag[0] if use_mag else None)
+        _initialize(ekf, acc, mag if use_mag else None)
         res["quat"][0] = ekf.q
         start = 1
     rec = np.empty((N, 27))  # per update: diag(P) (15), vec(D) (9), b (3); split into res at the end

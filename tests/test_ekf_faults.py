@@ -148,6 +148,24 @@ def test_an_outlier_first_magnetometer_sample_does_not_disable_the_magnetometer(
     np.testing.assert_allclose(ekf.mag_ref, [np.hypot(f[0], f[1]), 0.0, f[2]], atol=0.5)
 
 
+@pytest.mark.parametrize("reference", [False, True])
+def test_an_outlier_first_accelerometer_sample_does_not_start_the_filter_lost(flight, reference):
+    """A first accelerometer sample 30 m/s^2 off used to be the one the attitude was initialised from: 148 deg
+    off for the 10 s until the recovery re-anchored it.  Batch runs now start from the first of the first five
+    samples that pass the norm gates: no reset, and the error never more than 0.5 deg above the clean run's
+    (measured: the same 1.9 deg start, one sample's triad, both paths)."""
+    clean = flight.slice(0, 1500)
+    log = copy.deepcopy(clean)
+    log.acc[0] += np.array([30.0, 0.0, 0.0])
+    errs = []
+    for data in (clean, log):
+        ekf = GyroCalEKF(None, NoiseConfig(), rate=RATE, mag_ref=sim.FIELD_NED)
+        res = ekf.run(data, reference=reference)
+        errs.append(np.degrees(qt.angle_between(res["quat"], data.truth["quat"])))
+        assert ekf.n_updates["attitude_resets"] == 0
+    assert np.all(errs[1] < errs[0] + 0.5), float(np.max(errs[1] - errs[0]))
+
+
 def test_heading_recovers_after_a_disturbance(flight):
     """A heading error carried through a magnetic disturbance: when the field comes back the chi-square gate
     rejects it (the filter's heading variance is small), for ``recover_after`` = 10 s; then the field, which
