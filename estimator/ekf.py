@@ -833,7 +833,9 @@ class GyroCalEKF(ExtendedKalmanFilter):
     def run(self, log, reference=False):
         """Filter a whole :class:`initcal.ImuLog` (or anything with ``t``, ``gyro``, ``acc``, ``mag``) and
         return the named arrays of :class:`estimator.runner.EKFResult`; ``reference=True`` loops over
-        :meth:`step` (slow, the reference) instead of the fast block core."""
+        :meth:`step` (slow, the reference) instead of the fast block core.  A filter not yet initialised starts
+        from the first of the first five samples that pass the norm gates (:func:`estimator.runner._initialize`),
+        not blindly from sample 0 as :meth:`step` does."""
         from .runner import run_fast, run_reference
 
         fn = run_reference if reference else run_fast
