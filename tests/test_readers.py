@@ -71,6 +71,42 @@ def test_fusion_read_without_units_warns_with_the_likely_unit():
     assert log.meta["warnings"][:2] == msgs[:2]
 
 
+@pytest.mark.parametrize("topic", ["sensor_mag", "vehicle_magnetometer"])
+def test_ulog_magnetometer_from_its_own_topic(monkeypatch, topic):
+    """Newer PX4 logs carry the magnetometer in its own topic, at its own rate, not in sensor_combined.  No such
+    log is at hand, so the real sample log is re-shaped: its sensor_combined field zeroed and moved to a
+    ``topic`` dataset at a fifth of the rate, in shuffled row order.  The reader must find it, sort it and
+    interpolate it onto the sensor_combined time stamps: within 2 % of the field of the untouched log (measured
+    0.7 %, the interpolation between 50 Hz samples), and name the source."""
+    import types
+
+    import pyulog
+
+    original = quiet_read(ULOG)
+    real = pyulog.ULog
+
+    def reshaped(path, *args, **kwargs):
+        ulog = real(path, *args, **kwargs)
+        sc = next(d for d in ulog.data_list if d.name == "sensor_combined" and d.multi_id == 0)
+        rows = np.arange(0, len(sc.data["timestamp"]), 5)
+        rows = np.random.default_rng(0).permutation(rows)
+        data = {"timestamp": sc.data["timestamp"][rows]}
+        names = ("x", "y", "z") if topic == "sensor_mag" else tuple(f"magnetometer_ga[{i}]" for i in range(3))
+        for i, name in enumerate(names):
+            data[name] = sc.data[f"magnetometer_ga[{i}]"][rows].copy()
+            sc.data[f"magnetometer_ga[{i}]"] = np.zeros_like(sc.data[f"magnetometer_ga[{i}]"])
+        ulog.data_list.append(types.SimpleNamespace(name=topic, multi_id=0, data=data))
+        return ulog
+
+    monkeypatch.setattr(pyulog, "ULog", reshaped)
+    log = quiet_read(ULOG)
+    assert log.meta["mag_source"] == f"{topic} (interpolated)"
+    np.testing.assert_array_equal(log.t, original.t)
+    field = np.linalg.norm(original.mag, axis=1).mean()
+    inside = (log.t > log.t[0] + 0.05) & (log.t < log.t[-1] - 0.05)  # interpolation, not extrapolation
+    assert np.abs(log.mag[inside] - original.mag[inside]).max() < 0.02 * field
+
+
 def test_ulog_sensor_combined_parameters_and_px4_attitude():
     log = quiet_read(ULOG)
     assert log.meta["format"] == "ulog" and len(log) == 2373
