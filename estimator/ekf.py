@@ -126,6 +126,9 @@ class EKFOptions:
     the accelerometer levels the attitude; no magnetometer update meanwhile), then turned about "down" so that its
     horizontal part points north (the attitude is turned with it); one noisy sample would put its noise into the
     dip, which the field update then imposes on the tilt.  0: the field of the first sample;
+    startup_time, recover_after_start: s; during the first ``startup_time`` s the recovery waits only
+    ``recover_after_start`` s (the attitude then rests on the one sample :meth:`initialize` had, which may be an
+    outlier, and on no history);
     matrix_learn_acc: m/s^2 or None; when set, an update interval may change D only if it is quiet: at least
     half of its samples passed the accelerometer's norm gate and their RMS of ``|a_k| - g`` is below this.
     Elsewhere the update is a Schmidt "consider" update of D: its gain rows for D are zero (``K[3:12] = 0``),
@@ -150,6 +153,8 @@ class EKFOptions:
     recover_min_deg: float = 5.0
     recover_realign_deg: float = 15.0
     mag_dip_tol_deg: float | None = 5.0
+    startup_time: float = 2.0
+    recover_after_start: float = 0.5
     matrix_learn_acc: float | None = None
     mag_ref_time: float = 1.0
 
@@ -681,7 +686,10 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self._rejected_sums[1] += self.mag_sum
         self._rejected_counts[0] += self.count
         self._rejected_counts[1] += self.mag_n
-        if self._acc_rejected_samples < o.recover_after * self.rate:
+        # at the start the attitude rests on one sample and no history: a shorter wait (recover_after_start)
+        wait = o.recover_after if self.n_samples > o.startup_time * self.rate else min(o.recover_after,
+                                                                                      o.recover_after_start)
+        if self._acc_rejected_samples < wait * self.rate:
             return False
         seen, agreed = self._rejected_mag_votes
         if seen and 2 * agreed > seen:

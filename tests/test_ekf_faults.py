@@ -148,8 +148,8 @@ def test_an_outlier_first_magnetometer_sample_does_not_disable_the_magnetometer(
     np.testing.assert_allclose(ekf.mag_ref, [np.hypot(f[0], f[1]), 0.0, f[2]], atol=0.5)
 
 
-@pytest.mark.parametrize("reference", [False, True])
-def test_an_outlier_first_accelerometer_sample_does_not_start_the_filter_lost(flight, reference):
+@pytest.mark.parametrize("path", ["fast", "reference"])
+def test_an_outlier_first_accelerometer_sample_does_not_start_the_filter_lost(flight, path):
     """A first accelerometer sample 30 m/s^2 off used to be the one the attitude was initialised from: 148 deg
     off for the 10 s until the recovery re-anchored it.  Batch runs now start from the first of the first five
     samples that pass the norm gates: no reset, and the error never more than 0.5 deg above the clean run's
@@ -160,10 +160,27 @@ def test_an_outlier_first_accelerometer_sample_does_not_start_the_filter_lost(fl
     errs = []
     for data in (clean, log):
         ekf = GyroCalEKF(None, NoiseConfig(), rate=RATE, mag_ref=sim.FIELD_NED)
-        res = ekf.run(data, reference=reference)
+        res = ekf.run(data, reference=path == "reference")
         errs.append(np.degrees(qt.angle_between(res["quat"], data.truth["quat"])))
         assert ekf.n_updates["attitude_resets"] == 0
     assert np.all(errs[1] < errs[0] + 0.5), float(np.max(errs[1] - errs[0]))
+
+
+def test_step_recovers_quickly_from_an_outlier_first_sample(flight):
+    """The per-sample API has only the first sample to start from; at the start the recovery waits
+    ``recover_after_start`` = 0.5 s instead of 10 s: one reset, and from 1 s on the error is as small as in the
+    clean run (below 1 deg; measured 0.3 from 0.6 s on)."""
+    log = copy.deepcopy(flight.slice(0, 1500))
+    log.acc[0] += np.array([30.0, 0.0, 0.0])
+    ekf = GyroCalEKF(None, NoiseConfig(), rate=RATE, mag_ref=sim.FIELD_NED)
+    q = []
+    for k in range(len(log)):
+        ekf.step(log.gyro[k], log.acc[k], log.mag[k])
+        q.append(ekf.q)
+    err = np.degrees(qt.angle_between(np.array(q), log.truth["quat"]))
+    assert err[0] > 90.0  # the start really was lost
+    assert ekf.n_updates["attitude_resets"] == 1
+    assert err[log.t >= 1.0].max() < 1.0
 
 
 def test_heading_recovers_after_a_disturbance(flight):
