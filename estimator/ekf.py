@@ -126,6 +126,10 @@ class EKFOptions:
     the accelerometer levels the attitude; no magnetometer update meanwhile), then turned about "down" so that its
     horizontal part points north (the attitude is turned with it); one noisy sample would put its noise into the
     dip, which the field update then imposes on the tilt.  0: the field of the first sample;
+    mag_dip_tol_deg: deg or None; a magnetometer update is used only when its world-frame field's dip (angle
+    below the horizontal, the tilt taken from the current attitude) is within this of the reference's: a nearby
+    magnet turns the field out of the dip as well as changing its norm, and in heading mode the 1-D chi-square
+    gate alone let BROAD's magnet through; None disables it;
     startup_time, recover_after_start: s; during the first ``startup_time`` s the recovery waits only
     ``recover_after_start`` s (the attitude then rests on the one sample :meth:`initialize` had, which may be an
     outlier, and on no history);
