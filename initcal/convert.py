@@ -105,6 +105,25 @@ def _propagate(fun, x, cov, blocks=_THETA):
     return 0.5 * (out + out.T)
 
 
+def _tool_params(cal, from_theta):
+    """A tool's parameter vector ``from_theta(theta)`` of ``cal`` and its covariance (None without one)."""
+    theta = cal.vector
+    return from_theta(theta), _propagate(from_theta, theta, cal.covariance)
+
+
+def _model_params(p, theta_from, blocks):
+    """Our ``theta`` (vec(D) row-major, b) from a tool's calibration ``p`` (``p.vector()`` made of ``blocks``,
+    see :func:`_floor`) and its 12x12 covariance (None without one)."""
+    v = p.vector()
+    return theta_from(v), _propagate(theta_from, v, p.covariance, blocks)
+
+
+def _calibration(theta, cov, unit, method, diagnostics=None):
+    """The :class:`GyroCalibration` of a ``theta`` (12,) and its covariance."""
+    return GyroCalibration(theta[:9].reshape(3, 3), theta[9:], cov, unit=unit, method=method,
+                           diagnostics=diagnostics or {})
+
+
 def with_raw_unit(cal: GyroCalibration, unit: str) -> GyroCalibration:
     """The same calibration with the raw output expressed in another unit (``"rad/s"`` <-> ``"deg/s"``).
 
@@ -258,22 +277,18 @@ def to_imu_tk(cal: GyroCalibration) -> ImuTkCalibration:
     ``K_j = M_jj`` and ``T = M diag(1/K)`` (unit diagonal), ``M = inv(D)``; K in rad/s per raw unit.  Raises
     ``ValueError`` if a diagonal entry of ``inv(D)`` is zero (no unit-diagonal factorisation exists).
     """
-    theta = cal.vector
     M = np.linalg.inv(cal.matrix)
     if np.any(np.abs(np.diag(M)) < 1e-12 * np.abs(M).max()):
         raise ValueError("imu_tk: inv(D) has a zero diagonal entry; T*K with a unit-diagonal T cannot hold it")
-    v = _imu_tk_from_theta(theta)
-    cov = _propagate(_imu_tk_from_theta, theta, cal.covariance)
+    v, cov = _tool_params(cal, _imu_tk_from_theta)
     return ImuTkCalibration(_imu_tk_T(v[:6]), v[6:9], v[9:], covariance=cov, unit=cal.unit)
 
 
 def from_imu_tk(p: ImuTkCalibration, method="imu_tk") -> GyroCalibration:
     """``D = inv(T K)``, ``b = B`` (see :func:`to_imu_tk`); covariance over ``p.names`` mapped to (D, b)."""
-    v = p.vector()
-    theta = _theta_from_imu_tk(v)
     # the diagonal of T is fixed at 1 by imu_tk: only the 6 off-diagonal terms are parameters
-    cov = _propagate(_theta_from_imu_tk, v, p.covariance, ((6, "unit"), (3, "scale"), (3, "bias")))
-    return GyroCalibration(theta[:9].reshape(3, 3), theta[9:], cov, unit=p.unit, method=method)
+    theta, cov = _model_params(p, _theta_from_imu_tk, ((6, "unit"), (3, "scale"), (3, "bias")))
+    return _calibration(theta, cov, p.unit, method)
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -370,9 +385,7 @@ def to_imucal(cal: GyroCalibration) -> ImucalCalibration:
     ``K_g_i`` is the norm of row i of ``D * pi/180``, ``R_g`` its rows normalised.  ``K_ga`` is written as zeros:
     our model has no g-sensitivity, so imucal will not correct for it (recorded in ``dropped``).
     """
-    theta = cal.vector
-    v = _imucal_from_theta(theta)
-    cov = _propagate(_imucal_from_theta, theta, cal.covariance)
+    v, cov = _tool_params(cal, _imucal_from_theta)
     return ImucalCalibration(np.diag(v[:3]), v[3:12].reshape(3, 3), v[12:], None, covariance=cov, unit=cal.unit,
                              dropped=["K_ga (gyro g-sensitivity) set to zero: gyrocal's model has none"])
 
@@ -384,16 +397,14 @@ def from_imucal(p: ImucalCalibration, calibrated_acc=None, method="imucal") -> G
     the mean specific force of the session) it is folded into the bias, otherwise it is dropped and the
     result's ``diagnostics["dropped"]`` says so.
     """
-    v = p.vector()
-    theta = _theta_from_imucal(v)
-    cov = _propagate(_theta_from_imucal, v, p.covariance, ((3, "scale"), (9, "unit"), (3, "bias")))
+    theta, cov = _model_params(p, _theta_from_imucal, ((3, "scale"), (9, "unit"), (3, "bias")))
     diag = {}
     if calibrated_acc is not None:
         theta[9:] += p.K_ga @ np.asarray(calibrated_acc, dtype=float)
         diag["notes"] = ["imucal K_ga folded into the bias at the given accelerometer reading"]
     elif np.any(p.K_ga != 0):
         diag["dropped"] = ["imucal K_ga (gyro g-sensitivity) dropped: gyrocal's model has none"]
-    return GyroCalibration(theta[:9].reshape(3, 3), theta[9:], cov, unit=p.unit, method=method, diagnostics=diag)
+    return _calibration(theta, cov, p.unit, method, diag)
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -491,9 +502,7 @@ def to_kalibr(cal: GyroCalibration) -> KalibrCalibration:
     A calibration in deg/s is converted to rad/s first; one in counts raises ``ValueError``.
     """
     cal = _need_rad_s(cal, "Kalibr")
-    theta = cal.vector
-    v = _kalibr_from_theta(theta)
-    cov = _propagate(_kalibr_from_theta, theta, cal.covariance)
+    v, cov = _tool_params(cal, _kalibr_from_theta)
     return KalibrCalibration(v[:9].reshape(3, 3), v[9:18].reshape(3, 3), v[18:], None, covariance=cov,
                              dropped=["A (gyro g-sensitivity) set to zero: gyrocal's model has none",
                                       "the gyro bias is not part of Kalibr's imu.yaml (Kalibr re-estimates it)"])
@@ -501,11 +510,9 @@ def to_kalibr(cal: GyroCalibration) -> KalibrCalibration:
 
 def from_kalibr(p: KalibrCalibration, method="kalibr") -> GyroCalibration:
     """``D = M @ C_gyro_i``, ``b = p.bias`` (zero unless given), raw in rad/s; ``A`` is dropped (noted)."""
-    v = p.vector()
-    theta = _theta_from_kalibr(v)
-    cov = _propagate(_theta_from_kalibr, v, p.covariance, ((9, "scale"), (9, "unit"), (3, "bias")))
+    theta, cov = _model_params(p, _theta_from_kalibr, ((9, "scale"), (9, "unit"), (3, "bias")))
     diag = {"dropped": ["Kalibr A (gyro g-sensitivity) dropped: gyrocal's model has none"]} if np.any(p.A != 0) else {}
-    return GyroCalibration(theta[:9].reshape(3, 3), theta[9:], cov, unit="rad/s", method=method, diagnostics=diag)
+    return _calibration(theta, cov, "rad/s", method, diag)
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -574,18 +581,14 @@ def to_fusion(cal: GyroCalibration) -> FusionCalibration:
     ``sensitivity_j`` is the j-th diagonal entry of ``inv(D) * 180/pi`` (deg/s per raw unit), ``misalignment``
     that matrix with its columns divided by the sensitivities (unit diagonal); ``offset = b``.
     """
-    theta = cal.vector
-    v = _fusion_from_theta(theta)
-    cov = _propagate(_fusion_from_theta, theta, cal.covariance)
+    v, cov = _tool_params(cal, _fusion_from_theta)
     return FusionCalibration(v[:9].reshape(3, 3), v[9:12], v[12:], covariance=cov, unit=cal.unit)
 
 
 def from_fusion(p: FusionCalibration, method="fusion") -> GyroCalibration:
     """``D = inv(misalignment @ diag(sensitivity) * pi/180)``, ``b = offset``."""
-    v = p.vector()
-    theta = _theta_from_fusion(v)
-    cov = _propagate(_theta_from_fusion, v, p.covariance, ((9, "unit"), (3, "scale"), (3, "bias")))
-    return GyroCalibration(theta[:9].reshape(3, 3), theta[9:], cov, unit=p.unit, method=method)
+    theta, cov = _model_params(p, _theta_from_fusion, ((9, "unit"), (3, "scale"), (3, "bias")))
+    return _calibration(theta, cov, p.unit, method)
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -654,9 +657,7 @@ def to_px4(cal: GyroCalibration, instance=0) -> Px4Calibration:
     size.  A calibration in deg/s is converted to rad/s; one in counts raises ``ValueError``.
     """
     cal = _need_rad_s(cal, "PX4")
-    theta = cal.vector
-    v = _px4_from_theta(theta)
-    cov = _propagate(_px4_from_theta, theta, cal.covariance)
+    v, cov = _tool_params(cal, _px4_from_theta)
     M = np.linalg.inv(cal.matrix)
     T = M / np.diag(M)[None, :]
     off = np.abs(T - np.diag(np.diag(T))).max()
@@ -669,13 +670,8 @@ def from_px4(p: Px4Calibration, method="px4") -> GyroCalibration:
     """``D = diag(1 / scale)``, ``b = offset`` (rad/s); covariance over ``p.names`` mapped to (D, b)."""
     def fun(v):
         return np.concatenate([np.diag(1.0 / v[3:]).ravel(), v[:3]])
-    v = p.vector()
-    theta = fun(v)
-    cov = None
-    if p.covariance is not None:
-        J = _jacobian(fun, v, _floor(v, ((3, "bias"), (3, "scale"))))
-        cov = J @ p.covariance @ J.T
-    return GyroCalibration(theta[:9].reshape(3, 3), theta[9:], cov, unit="rad/s", method=method)
+    theta, cov = _model_params(p, fun, ((3, "bias"), (3, "scale")))
+    return _calibration(theta, cov, "rad/s", method)
 
 
 @dataclass
