@@ -543,12 +543,16 @@ class GyroCalEKF(ExtendedKalmanFilter):
         P[:, ATT] = P[:, ATT] @ G.T
         self.P = 0.5 * (P + P.T)
         if self.count:
-            Rd = quat_matrix(dq)
-            self.acc_sum = Rd @ self.acc_sum
-            self.acc_all_sum = Rd @ self.acc_all_sum
-            self.mag_sum = Rd @ self.mag_sum
+            self._rotate_pending(quat_matrix(dq))
         if sync:
             self._sync_x()
+
+    def _rotate_pending(self, Rw):
+        """Turn the pending world-frame sums of the update interval with a world-frame rotation ``Rw`` (3, 3)
+        applied to the nominal attitude (a reset, a recovery or the reference field's heading turn)."""
+        self.acc_sum = Rw @ self.acc_sum
+        self.acc_all_sum = Rw @ self.acc_all_sum
+        self.mag_sum = Rw @ self.mag_sum
 
     # ------------------------------------------------------------------------------------------------
     def accumulate(self, acc, mag=None):
@@ -727,10 +731,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         else:
             dq = quat_exp(*eps)
         self.q = quat_mul(dq, self.q)
-        Rc = quat_matrix(dq)
-        self.acc_sum = Rc @ self.acc_sum
-        self.acc_all_sum = Rc @ self.acc_all_sum
-        self.mag_sum = Rc @ self.mag_sum
+        self._rotate_pending(quat_matrix(dq))
         self.P[ATT, ATT] = o.recover_std**2 * np.eye(3)
         self._sync_x()
         return True
@@ -760,9 +761,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         dq = quat_exp(0.0, 0.0, psi)
         self.q = quat_mul(dq, self.q)
         Rz = quat_matrix(dq)
-        self.acc_sum = Rz @ self.acc_sum
-        self.acc_all_sum = Rz @ self.acc_all_sum
-        self.mag_sum = Rz @ self.mag_sum
+        self._rotate_pending(Rz)
         self.P[ATT, :] = Rz @ self.P[ATT, :]
         self.P[:, ATT] = self.P[:, ATT] @ Rz.T
         self._sync_x()
