@@ -82,10 +82,17 @@ class NoiseConfig:
 
     @classmethod
     def vehicle(cls, **changes):
-        """A flying or driving vehicle without a velocity aid: speeds of a few m/s held for ~10 s, so the
-        accelerometer informs the tilt only over longer times; a steady cruise looks like a rest, so no
-        zero-velocity update; bias random walk of a warm, vibrating sensor."""
-        return replace(cls(vel_std=3.0, vel_tau=5.0, bias_rw=5e-5, zupt_std=0.0), **changes)
+        """A flying or driving vehicle without a velocity aid: speeds of several m/s, held for seconds and
+        changed in a few, so the accelerometer informs the tilt only over longer times; a steady cruise looks
+        like a rest, so no zero-velocity update; bias random walk of a warm, vibrating sensor.
+
+        A vehicle's velocity is not an Ornstein-Uhlenbeck process: it jumps between set points and holds them,
+        so a prior with the velocity's true spread (3-4 m/s for the simulated multicopter of
+        :class:`sim.motion.DroneConfig`) reads a held cruise as a tilt error and, through it, learns D_xx and
+        D_yy from the wrong cause (2.5x overconfident there).  The prior is widened to 6 m/s with 3 s: chosen
+        on 20 simulated 10-min flights (seed 0), it held on 20 others (seed 1) and on faster (12 m/s, 6 m/s^2)
+        and slower (3 m/s) flights: no run ended with D further from the truth than its start."""
+        return replace(cls(vel_std=6.0, vel_tau=3.0, bias_rw=5e-5, zupt_std=0.0), **changes)
 
     @classmethod
     def bench(cls, **changes):

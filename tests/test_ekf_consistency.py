@@ -97,15 +97,17 @@ def test_drone_nees_is_not_overconfident(drone):
     assert DIM / 2 < mean < hi, (mean, DIM / 2, hi)
 
 
-@pytest.mark.xfail(strict=True, reason="9 of 20 multicopter flights (vehicle profile, 3 min) end with D further from "
-                                       "the truth than their start (ratio start/end min 0.82, median 1.02, max 1.36: "
-                                       "D hardly learnt from a multicopter's small rates, and pushed the wrong way)")
+@pytest.mark.xfail(strict=True, reason="6 of 20 multicopter flights (vehicle profile, 3 min, factory prior) end with D "
+                                       "further from the truth than their start (ratio start/end min 0.85, median "
+                                       "1.03, max 1.29): with thrust the only specific force and the field used for "
+                                       "heading only, only D's third column is observable, from the yaw turns")
 def test_no_drone_run_ends_with_D_further_from_the_truth(drone):
     assert _ratios(drone).min() > 1.0
 
 
-@pytest.mark.xfail(strict=True, reason="10-min multicopter flight from a 1-2 % start, vehicle profile: the D error "
-                                       "falls 1.6x (target 3x) and the final NEES is 45 (overconfident)")
+@pytest.mark.xfail(strict=True, reason="10-min multicopter flight from a 1-2 % start (2-4 sigma outside the factory "
+                                       "prior), vehicle profile: the D error falls 1.3x (target 3x): only D_xz, D_yz "
+                                       "and D_zz are observable (bench/ekf_flights.py --kinds drone)")
 def test_D_error_falls_on_a_10_min_drone_flight():
     tr = flight_trial(2000, duration=600.0, motion="drone", noise=NoiseConfig.vehicle(),
                       truth=offset_calibration(np.random.default_rng([8, 0])))
