@@ -25,8 +25,15 @@ class NoiseConfig:
     matrix_rw: random-walk density of each entry of D, 1/sqrt(s) (0: D constant);
     bias_rw: random-walk density of b, output unit/sqrt(s);
     acc_noise: accelerometer white noise, std per sample, m/s^2;
-    acc_bias: residual accelerometer bias and scale error, m/s^2 (a per-interval error of the velocity
-        increment; it keeps a rest from claiming a tilt better than the accelerometer's calibration);
+    acc_bias: accelerometer error that the bias state does not hold (scale error, misalignment, vibration
+        rectification), m/s^2 (a per-interval error of the velocity increment; it keeps a rest from claiming a
+        tilt better than the accelerometer's calibration);
+    acc_offset_std: 1-sigma of the accelerometer's bias at the start, m/s^2 per body axis (the bias is a state,
+        learnt as the sensor turns; ``acc_bias`` still covers the rest): 0.05 (5 mg, a factory-trimmed part
+        after soldering, or one calibrated by ``gyrocal calibrate``'s accelerometer section) was chosen on
+        BROAD's tuning trials among 0.03, 0.05 and 0.1 (0.1 let fast translation move it, trial 16 +1.5 deg);
+        in simulation it holds a true bias of 0.1 m/s^2 per axis (D NEES as for none); acc_offset_rw: its
+        random-walk density, m/s^2/sqrt(s);
     vel_std: stationary std of each world-frame velocity component, m/s (the Ornstein-Uhlenbeck prior that
         ties the tilt to gravity: linear acceleration is the derivative of a velocity this large);
     vel_tau: correlation time of the velocity, s;
@@ -57,6 +64,8 @@ class NoiseConfig:
     bias_rw: float = 2e-5
     acc_noise: float = 0.05
     acc_bias: float = 0.1
+    acc_offset_std: float = 0.05
+    acc_offset_rw: float = 1e-4
     vel_std: float = 0.5
     vel_tau: float = 0.3
     motion_tau: float = 2.0
@@ -82,10 +91,17 @@ class NoiseConfig:
 
     @classmethod
     def vehicle(cls, **changes):
-        """A flying or driving vehicle without a velocity aid: speeds of a few m/s held for ~10 s, so the
-        accelerometer informs the tilt only over longer times; a steady cruise looks like a rest, so no
-        zero-velocity update; bias random walk of a warm, vibrating sensor."""
-        return replace(cls(vel_std=3.0, vel_tau=5.0, bias_rw=5e-5, zupt_std=0.0), **changes)
+        """A flying or driving vehicle without a velocity aid: speeds of several m/s, held for seconds and
+        changed in a few, so the accelerometer informs the tilt only over longer times; a steady cruise looks
+        like a rest, so no zero-velocity update; bias random walk of a warm, vibrating sensor.
+
+        A vehicle's velocity is not an Ornstein-Uhlenbeck process: it jumps between set points and holds them,
+        so a prior with the velocity's true spread (3-4 m/s for the simulated multicopter of
+        :class:`sim.motion.DroneConfig`) reads a held cruise as a tilt error and, through it, learns D_xx and
+        D_yy from the wrong cause (2.5x overconfident there).  The prior is widened to 6 m/s with 3 s: chosen
+        on 20 simulated 10-min flights (seed 0), it held on 20 others (seed 1) and on faster (12 m/s, 6 m/s^2)
+        and slower (3 m/s) flights: no run ended with D further from the truth than its start."""
+        return replace(cls(vel_std=6.0, vel_tau=3.0, bias_rw=5e-5, zupt_std=0.0), **changes)
 
     @classmethod
     def bench(cls, **changes):

@@ -7,13 +7,14 @@ tuning constant in one array ``p`` (:data:`PARAMS`, filled from :class:`estimato
 :class:`estimator.config.EKFOptions`).  Frames and units: world NED, body = sensor frame; ``q`` body->NED,
 scalar first; gyro in its output unit, accelerometer m/s^2, magnetometer any unit, time s.
 
-Error state (21), the state of ``P``::
+Error state (24), the state of ``P``::
 
     eps (0:3)    world-frame attitude error, rad:      q_true = exp(eps) ⊗ q
     v   (3:6)    world-frame velocity, m/s (NED)
     v_c (6:9)    v at the start of the current update interval (a stochastic clone)
     d   (9:18)   vec(D_true - D), row-major
     db  (18:21)  b_true - b
+    dba (21:24)  ba_true - ba, the accelerometer's bias, m/s^2, body frame (f_true = f - ba)
 
 Per sample (raw gyro ``u``, step ``dt``; :func:`predict`)::
 
@@ -34,8 +35,13 @@ Per update interval of length ``T`` (:func:`close_interval`):
 * accelerometer (every interval with samples): the world-frame velocity increment it measures, through the
   nominal attitudes ``R_k``, against the velocity states::
 
-      y = sum_k R_k f_k dt_k + g_ned T_a  -  (v - v_c),     H = [[F]x, I3, -I3, 0, 0],  F = sum_k R_k f_k dt_k
-      R = (acc_noise^2 sum dt_k^2 + (acc_bias T_a)^2) I3
+      y = F + g_ned T_a  -  (v - v_c),   F = sum_k R_k (f_k - ba) dt_k,   H = [[F]x, I3, -I3, 0, 0, C],
+      C = sum_k R_k dt_k,   R = (acc_noise^2 sum dt_k^2 + (acc_bias T_a)^2) I3
+
+  The accelerometer's bias ``ba`` (prior ``acc_offset_std``, random walk ``acc_offset_rw``) is a state: a
+  constant bias turns with the sensor, so as white noise it would look like tilt errors that follow the
+  rotation, and leak into D.  ``acc_bias`` is what remains per interval (scale error, misalignment,
+  vibration rectification).
 
   Linear acceleration is the derivative of a bounded velocity: it is absorbed by ``v`` as far as the OU prior
   allows, and only the part that persists (a tilt error makes ``v`` grow by ``g`` per second per rad) corrects
@@ -76,15 +82,16 @@ except ImportError:  # pragma: no cover - numba is a dependency
             return args[0]
         return lambda f: f
 
-NX = 21  #: size of the error state
-ATT, VEL, VCL, MAT, BIA = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 18), slice(18, 21)
+NX = 24  #: size of the error state
+ATT, VEL, VCL, MAT, BIA, ACB = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 18), slice(18, 21),
+                                slice(21, 24))
 
 #: name -> size of each field of the state vector ``s``, in order.
 _FIELDS = [
-    ("q", 4), ("v", 3), ("v_c", 3), ("D", 9), ("M", 9), ("b", 3), ("P", NX * NX),
+    ("q", 4), ("v", 3), ("v_c", 3), ("D", 9), ("M", 9), ("b", 3), ("ba", 3), ("P", NX * NX),
     # the open update interval
     ("S", 36), ("S_dt", 36), ("Q_att", 9), ("T", 1), ("n", 1),
-    ("dv", 3), ("acc_dt2", 1), ("acc_T", 1), ("acc_n", 1), ("acc_since", 1),
+    ("dv", 3), ("acc_C", 9), ("acc_dt2", 1), ("acc_T", 1), ("acc_n", 1), ("acc_since", 1),
     ("mag_sum", 3), ("mag_n", 1), ("mag_bad", 1), ("gyro_sum", 3), ("rate_sum", 1), ("rest_all", 1),
     # rest detector (low-passed rate rad/s and specific force m/s^2, time steady s)
     ("motion_scale", 1), ("rest_lp_w", 3), ("rest_lp_a", 3), ("rest_time", 1), ("rest_seeded", 1),
@@ -113,7 +120,8 @@ PARAMS = ["gyro_noise", "matrix_rw", "bias_rw", "acc_noise", "acc_bias", "vel_st
           "mag_field_noise", "mag_norm_th", "mag_dip_th", "mag_new_time", "mag_new_first_time", "mag_new_min_gyr",
           "mag_max_rejection_time", "mag_rejection_factor", "mag_ref_tau", "rest_th_gyr", "rest_th_acc",
           "rest_min_t", "rest_tau", "rest_rate_std", "zupt_std", "init_time", "init_tilt_std",
-          "init_heading_std", "max_open_time", "mag_learns_matrix", "mag_heading_th", "mag_heading_reject_time", "mag_bad_share", "motion_tau"]
+          "init_heading_std", "max_open_time", "mag_learns_matrix", "mag_heading_th", "mag_heading_reject_time", "mag_bad_share", "motion_tau",
+          "acc_offset_rw"]
 PI = {name: i for i, name in enumerate(PARAMS)}
 
 # flags of an update interval (``last_flags`` and the batch result's ``flags``): bit values
@@ -302,9 +310,11 @@ def accumulate(s, p, acc, has_acc, mag, has_mag, dt):
     R = np.empty((3, 3))
     quat_to_matrix(s[O_q:O_q + 4], R)
     if has_acc:
-        fw0 = R[0, 0] * acc[0] + R[0, 1] * acc[1] + R[0, 2] * acc[2]
-        fw1 = R[1, 0] * acc[0] + R[1, 1] * acc[1] + R[1, 2] * acc[2]
-        fw2 = R[2, 0] * acc[0] + R[2, 1] * acc[1] + R[2, 2] * acc[2]
+        ba = s[O_ba:O_ba + 3]
+        c0, c1, c2 = acc[0] - ba[0], acc[1] - ba[1], acc[2] - ba[2]
+        fw0 = R[0, 0] * c0 + R[0, 1] * c1 + R[0, 2] * c2
+        fw1 = R[1, 0] * c0 + R[1, 1] * c1 + R[1, 2] * c2
+        fw2 = R[2, 0] * c0 + R[2, 1] * c1 + R[2, 2] * c2
         # rest detector, accelerometer part (body frame: the sensor's own stillness), low-passed over the time
         # since the previous accelerometer sample (its own rate, which may be below the gyro's)
         h_acc = s[O_acc_since] if s[O_acc_since] > 0.0 else dt
@@ -335,6 +345,9 @@ def accumulate(s, p, acc, has_acc, mag, has_mag, dt):
             s[O_dv] += fw0 * h
             s[O_dv + 1] += fw1 * h
             s[O_dv + 2] += fw2 * h
+            for i in range(3):
+                for j in range(3):
+                    s[O_acc_C + 3 * i + j] += R[i, j] * h
             s[O_acc_dt2] += h * h
             s[O_acc_T] += h
             s[O_acc_n] += 1.0
@@ -371,7 +384,7 @@ def accumulate(s, p, acc, has_acc, mag, has_mag, dt):
 # ---------------------------------------------------------------------------------------------- updates
 @njit(cache=_CACHE)
 def _inject(s, dx):
-    """Apply the error-state estimate ``dx`` (21) to the nominal state and reset the covariance."""
+    """Apply the error-state estimate ``dx`` (NX) to the nominal state and reset the covariance."""
     q = s[O_q:O_q + 4]
     dw, ex, ey, ez = rotvec_quat(dx[0], dx[1], dx[2])
     quat_mul_into(q, dw, ex, ey, ez, q[0], q[1], q[2], q[3])
@@ -379,6 +392,7 @@ def _inject(s, dx):
         s[O_v + i] += dx[3 + i]
         s[O_v_c + i] += dx[6 + i]
         s[O_b + i] += dx[18 + i]
+        s[O_ba + i] += dx[21 + i]
     for i in range(9):
         s[O_D + i] += dx[9 + i]
     inv3(s[O_D:O_D + 9], s[O_M:O_M + 9])
@@ -404,7 +418,7 @@ def _kalman_update(s, H, y, R, mask, chi2_gate):
     Returns ``(nis, beyond_gate)``; the nominal state is updated and the covariance reset.
 
     The Joseph form is used expanded, ``P - K H P - (K H P)^T + K S K^T`` (exact for any gain, so also for the
-    consider rows), which costs O(21^2 m) instead of three 21x21 products.
+    consider rows), which costs O(NX^2 m) instead of three NX x NX products.
     """
     P = s[O_P:O_P + NX * NX].reshape((NX, NX))
     m = y.shape[0]
@@ -500,6 +514,7 @@ def _flush_prediction(s, p):
         P[9 + k, 9 + k] += mrw2 * T
     for k in range(3):
         P[18 + k, 18 + k] += brw2 * T
+        P[21 + k, 21 + k] += p[P_acc_offset_rw] ** 2 * T
     s[O_S:O_S + 36] = 0.0
     s[O_S_dt:O_S_dt + 36] = 0.0
     s[O_Q_att:O_Q_att + 9] = 0.0
@@ -535,12 +550,14 @@ def _mag_update(s, p, mw, n, forced, window=0.0):
     mask = np.ones(NX, dtype=np.bool_)
     for i in range(3, 9):
         mask[i] = False
+    for i in range(21, 24):  # the field says nothing about the accelerometer (only through tilt, which it must not set)
+        mask[i] = False
     hold = forced or window > 0.0
     if hold or p[P_mag_learns_matrix] == 0.0:
         for i in range(9, 18):
             mask[i] = False
     if hold:
-        for i in range(18, NX):
+        for i in range(18, 21):
             mask[i] = False
     factor = p[P_mag_rejection_factor] ** 2 if forced and window <= 0.0 else 1.0
     T = max(s[O_T], window, 1e-9)
@@ -715,6 +732,8 @@ def close_interval(s, p):
         for i in range(3):
             H[i, 3 + i] = 1.0
             H[i, 6 + i] = -1.0
+            for j in range(3):
+                H[i, 21 + j] = s[O_acc_C + 3 * i + j]
         R = np.eye(3) * (p[P_acc_noise] ** 2 * s[O_acc_dt2] + (p[P_acc_bias] * Ta) ** 2)
         mask = np.ones(NX, dtype=np.bool_)
         nis, down = _kalman_update(s, H, y, R, mask, p[P_chi2_acc])
@@ -779,6 +798,8 @@ def _open_interval(s):
         s[O_dv + i] = 0.0
         s[O_mag_sum + i] = 0.0
         s[O_gyro_sum + i] = 0.0
+    for i in range(9):
+        s[O_acc_C + i] = 0.0
     s[O_acc_dt2] = 0.0
     s[O_acc_T] = 0.0
     s[O_acc_n] = 0.0
@@ -878,7 +899,7 @@ def run_batch(s, p, t, gyro, acc, has_acc, mag, has_mag, start,
     after the sample on which the start-up window needs leveling (``needs_level`` True), else at ``len(t)``.
 
     Sample k's step is ``t[k] - t[k-1]``; the first sample's is the step from the last sample of the previous
-    run (``t_last``) when the filter continues one, else the log's first step.  ``out_std`` (N, 21):
+    run (``t_last``) when the filter continues one, else the log's first step.  ``out_std`` (N, NX):
     1-sigma of the error state after the most recent update (held in between).
     """
     n = t.shape[0]

@@ -8,8 +8,8 @@ is the project's one convention (:mod:`initcal.model`)::
 
     raw = D @ omega + b,    omega = inv(D) @ (raw - b)
 
-filterpy vocabulary: ``x`` (21, 1) the nominal state ``[rotation vector of q (rad), v, v_c, vec(D), b]``; ``P``
-the covariance of the error state ``[eps, v, v_c, d, db]`` at the current sample; ``predict`` (one gyro
+filterpy vocabulary: ``x`` (24, 1) the nominal state ``[rotation vector of q (rad), v, v_c, vec(D), b, ba]``
+(``ba`` the accelerometer's bias, m/s^2, body frame); ``P`` the covariance of the error state ``[eps, v, v_c, d, db, dba]`` at the current sample; ``predict`` (one gyro
 sample), ``update`` (close the open update interval: accelerometer, rest and magnetometer updates),
 ``x_prior``/``P_prior`` (after the last prediction), ``x_post``/``P_post`` (after the last update), ``y``,
 ``S``, ``SI`` (the last accelerometer update), ``log_likelihood``, ``mahalanobis``; ``filterpy.common.Saver``
@@ -33,7 +33,7 @@ from initcal.model import GyroCalibration
 from . import core
 from .config import EKFOptions, NoiseConfig, config_from_dict, factory_prior
 
-STATE_VERSION = 1
+STATE_VERSION = 2
 #: the kernel's counters: CAL.json's diagnostics under these names, ``n_updates`` without the ``n_``
 _COUNTERS = ("n_samples", "n_intervals", "n_acc", "n_acc_downweighted", "n_mag", "n_mag_rejected", "n_mag_forced",
              "n_rest", "n_mag_new_ref")
@@ -42,9 +42,9 @@ _OUTCOME = {"last_acc_y", "last_acc_nis", "last_mag_y", "last_mag_nis", "last_fl
 
 
 def _nominal(s):
-    """filterpy's ``x`` of a kernel state ``s``: [rotation vector of q, v, v_c, vec(D), b] as (21, 1)."""
+    """filterpy's ``x`` of a kernel state ``s``: [rotation vector of q, v, v_c, vec(D), b, ba] as (24, 1)."""
     part = lambda name: s[core.LAYOUT[name][0]:core.LAYOUT[name][0] + core.LAYOUT[name][1]]  # noqa: E731
-    return np.concatenate([qt.to_rotvec(part("q")), part("v"), part("v_c"), part("D"), part("b")])[:, None]
+    return np.concatenate([qt.to_rotvec(part("q")), part("v"), part("v_c"), part("D"), part("b"), part("ba")])[:, None]
 
 
 class EKFResult(TypedDict):
@@ -52,7 +52,7 @@ class EKFResult(TypedDict):
 
     t (N,) s; quat (N, 4) body->NED scalar first, after each sample; v (N, 3) m/s NED; D (N, 3, 3); b (N, 3)
     output unit; D_std (N, 3, 3), b_std (N, 3), attitude_std (N, 3) rad (world-frame error about N, E, D),
-    v_std (N, 3) m/s: 1-sigma after the most recent update; update (N,) bool, an update interval closed on this
+    v_std (N, 3) m/s, acc_bias_std (N, 3) m/s^2: 1-sigma after the most recent update; update (N,) bool, an update interval closed on this
     sample; flags (N,) int, the interval's bits (``estimator.core.F_*``); acc_used, acc_downweighted, mag_used,
     mag_rejected, mag_forced, rest (N,) bool, from the flags; acc_innovation (N, 3) m/s (velocity increment,
     NED), acc_nis (N,), mag_innovation (N, 3) (heading mode: rad in column 0), mag_nis (N,): NaN where no
@@ -68,6 +68,7 @@ class EKFResult(TypedDict):
     b_std: np.ndarray
     attitude_std: np.ndarray
     v_std: np.ndarray
+    acc_bias_std: np.ndarray
     update: np.ndarray
     flags: np.ndarray
     acc_used: np.ndarray
@@ -116,6 +117,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self._view("q")[:] = (1.0, 0.0, 0.0, 0.0)
         self._view("motion_scale")[:] = 1.0
         self._set_calibration(cal)
+        self._P_internal()[core.ACB, core.ACB] = np.eye(3) * self.noise.acc_offset_std ** 2
         self._p = np.zeros(len(core.PARAMS))
         self._fill_params(mag_norm=None)
         self._zero3 = np.zeros(3)
@@ -151,7 +153,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
             init_time=o.init_time, init_tilt_std=o.init_tilt_std, init_heading_std=o.init_heading_std,
             max_open_time=o.max_open_time, mag_learns_matrix=float(o.mag_learns_matrix),
             mag_heading_th=math.radians(o.mag_heading_th), mag_heading_reject_time=o.mag_heading_reject_time,
-            mag_bad_share=o.mag_bad_share, motion_tau=n.motion_tau)
+            mag_bad_share=o.mag_bad_share, motion_tau=n.motion_tau, acc_offset_rw=n.acc_offset_rw)
         for k, v in vals.items():
             self._p[core.PI[k]] = v
 
@@ -169,9 +171,9 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self._view("M")[:] = np.linalg.inv(D).ravel()
         self._view("b")[:] = b
         P = self._P_internal()
-        P[9:, :] = 0.0
-        P[:, 9:] = 0.0
-        P[9:, 9:] = 0.5 * (cov + cov.T)
+        P[core.MAT.start:core.BIA.stop, :] = 0.0
+        P[:, core.MAT.start:core.BIA.stop] = 0.0
+        P[core.MAT.start:core.BIA.stop, core.MAT.start:core.BIA.stop] = 0.5 * (cov + cov.T)
 
     def _P_internal(self):
         return self._view("P").reshape(core.NX, core.NX)
@@ -183,7 +185,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         Keys: ``version``, ``unit`` (the gyro's), ``rate``, ``noise`` and ``options`` (the configuration),
         ``params`` (the kernel's constants derived from them, as used), and one key per field of
         :data:`estimator.core.LAYOUT` (attitude ``q``, ``v``, ``v_c``, ``D``, ``M``,
-        ``b``, ``P`` (21x21 as a list of rows), the open interval's sums, the rest detector, the reference
+        ``b``, ``ba``, ``P`` (24x24 as a list of rows), the open interval's sums, the rest detector, the reference
         field and disturbance timers, the start-up sums, the counters).  Setting it validates keys, shapes and
         finiteness and raises ``ValueError`` naming the first problem.
         """
@@ -267,6 +269,11 @@ class GyroCalEKF(ExtendedKalmanFilter):
         return self._view("v").copy()
 
     @property
+    def acc_bias(self):
+        """Accelerometer bias estimate, m/s^2, body frame (3,): the specific force is ``acc - acc_bias``."""
+        return self._view("ba").copy()
+
+    @property
     def D(self):
         """Distortion matrix (3, 3), a copy; assigning it keeps inv(D) consistent."""
         return self._view("D").reshape(3, 3).copy()
@@ -298,12 +305,12 @@ class GyroCalEKF(ExtendedKalmanFilter):
 
     @property
     def x(self):
-        """Nominal state (21, 1): rotation vector of q (rad), v, v_c (m/s), vec(D) row-major, b."""
+        """Nominal state (24, 1): rotation vector of q (rad), v, v_c (m/s), vec(D) row-major, b, ba (m/s^2)."""
         return _nominal(self._s)
 
     @property
     def P(self):
-        """Covariance of the error state at the current sample (21, 21), a copy; assignable."""
+        """Covariance of the error state at the current sample (24, 24), a copy; assignable."""
         return core.covariance_now(self._s, self._p)
 
     @P.setter
@@ -320,7 +327,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         """Current gyro calibration (D, b) with its 12x12 covariance, method "ekf"; assignable (sets D, b and
         their covariance, dropping their correlation with attitude and velocity)."""
         cnt = {k: int(self._s[core.LAYOUT[k][0]]) for k in _COUNTERS}
-        return GyroCalibration(self.D, self.b, self.P[9:, 9:].copy(), unit=self.unit, method="ekf",
+        return GyroCalibration(self.D, self.b, self.P[core.MAT.start:core.BIA.stop, core.MAT.start:core.BIA.stop].copy(), unit=self.unit, method="ekf",
                                diagnostics={**cnt, "update_rate": self.options.update_rate})
 
     @calibration.setter
@@ -448,22 +455,22 @@ class GyroCalEKF(ExtendedKalmanFilter):
 
     @property
     def x_prior(self):
-        """Nominal state after the last prediction (= the current one), (21, 1)."""
+        """Nominal state after the last prediction (= the current one), (24, 1)."""
         return self.x
 
     @property
     def P_prior(self):
-        """Covariance after the last prediction (= the current one), (21, 21)."""
+        """Covariance after the last prediction (= the current one), (24, 24)."""
         return self.P
 
     @property
     def x_post(self):
-        """Nominal state right after the last update, (21, 1)."""
+        """Nominal state right after the last update, (24, 1)."""
         return _nominal(self._post)
 
     @property
     def P_post(self):
-        """Covariance right after the last update, (21, 21)."""
+        """Covariance right after the last update, (24, 24)."""
         return self._post[core.O_P:core.O_P + core.NX ** 2].reshape(core.NX, core.NX).copy()
 
     def _measurements(self, acc, mag):
@@ -597,7 +604,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         return EKFResult(
             t=t, quat=out_q, v=out_v, D=out_D.reshape(N, 3, 3), b=out_b,
             D_std=out_std[:, 9:18].reshape(N, 3, 3), b_std=out_std[:, 18:21], attitude_std=out_std[:, 0:3],
-            v_std=out_std[:, 3:6], update=(flags & core.F_UPDATE) > 0, flags=flags,
+            v_std=out_std[:, 3:6], acc_bias_std=out_std[:, core.ACB], update=(flags & core.F_UPDATE) > 0, flags=flags,
             acc_used=(flags & core.F_ACC) > 0, acc_downweighted=(flags & core.F_ACC_DOWN) > 0,
             mag_used=(flags & (core.F_MAG | core.F_MAG_FORCED)) > 0, mag_rejected=(flags & core.F_MAG_REJECTED) > 0,
             mag_forced=(flags & core.F_MAG_FORCED) > 0, rest=(flags & core.F_REST) > 0,

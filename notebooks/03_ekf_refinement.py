@@ -18,10 +18,11 @@
 #
 # The batch calibration needs a calibration session. In flight, `estimator.GyroCalEKF` keeps refining it:
 # an error-state EKF whose nominal state is the attitude $q$ (body→NED), the world-frame velocity $v$, a clone
-# $v_c$ of $v$ at the start of the current update interval, $D$ and $b$; the error state (21) is
+# $v_c$ of $v$ at the start of the current update interval, $D$, $b$ and the accelerometer's bias $b_a$ (m/s²,
+# body frame); the error state (24) is
 #
 # $$\delta = [\,\varepsilon\ (3),\ \delta v\ (3),\ \delta v_c\ (3),\ \delta d = \mathrm{vec}(D_{true} - D)\ (9),\
-#   \delta b = b_{true} - b\ (3)\,], \qquad R(q_{true}) = \mathrm{Exp}(\varepsilon)\,R(q).$$
+#   \delta b = b_{true} - b\ (3),\ \delta b_a\ (3)\,], \qquad R(q_{true}) = \mathrm{Exp}(\varepsilon)\,R(q).$$
 #
 # **Prediction** with each raw gyro sample $u_k$: $\omega_k = M(u_k - b)$, $M = D^{-1}$,
 # $q_k = q_{k-1}\otimes\exp(\omega_k\,dt)$. Since $d\omega = -M\,dD\,\omega - M\,db - M\,n$, with

@@ -4,7 +4,7 @@ the per-sample path (:func:`step_through`) that tests compare with :meth:`GyroCa
 Used by ``tests/test_ekf*.py`` (reduced), ``bench/ekf_nees.py`` and ``bench/hexrotor.py`` (full size) and
 notebook 03.  Units as in :mod:`estimator.ekf`: attitude errors in degrees (world frame, body->NED), D
 unitless, b in rad/s.  The calibration error is ``e = [vec(D - D_true) row-major, b - b_true]`` (12), the order
-of the 12x12 covariance block ``P[9:, 9:]`` of the filter's error state; its NEES ``e^T P^-1 e`` is
+of the 12x12 covariance block ``P[9:21, 9:21]`` of the filter's error state; its NEES ``e^T P^-1 e`` is
 chi-square with 12 degrees of freedom for a consistent filter.
 """
 from __future__ import annotations
@@ -38,7 +38,7 @@ def nees_band(n_runs, dim=12, p=0.95):
 
 
 def calibration_error(D, b, D_true, b_true):
-    """``[vec(D - D_true) row-major, b - b_true]`` (12,), the order of the EKF's covariance block ``P[9:, 9:]``."""
+    """``[vec(D - D_true) row-major, b - b_true]`` (12,), the order of the EKF's covariance block ``P[9:21, 9:21]``."""
     return np.concatenate([(np.asarray(D) - np.asarray(D_true)).ravel(), np.asarray(b) - np.asarray(b_true)])
 
 

@@ -142,12 +142,15 @@ def offset_calibration(rng, low=0.01, high=0.02, bias=0.01, unit="rad/s"):
 
 
 def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration | None = None, rng=None,
-                    gyro_noise=5e-4, bias_rw=1e-5, acc_noise=0.05, mag_noise=0.5, with_mag=True, **overrides):
+                    gyro_noise=5e-4, bias_rw=1e-5, acc_noise=0.05, mag_noise=0.5, with_mag=True, acc_bias=0.0,
+                    **overrides):
     """A simulated flight log (:class:`initcal.ImuLog` with truth) for the online calibration filter.
 
     ``gyro_noise`` is the white noise density (rad/s/sqrt(Hz); per-sample std ``gyro_noise * sqrt(rate)``),
     ``bias_rw`` the bias random-walk density (rad/s/sqrt(s)), ``acc_noise`` (m/s^2) and ``mag_noise`` (uT) are
-    per-sample standard deviations: the same meanings as :class:`estimator.config.NoiseConfig`.  ``truth`` is
+    per-sample standard deviations: the same meanings as :class:`estimator.config.NoiseConfig`.  ``acc_bias``
+    (m/s^2): the accelerometer's constant bias is drawn N(0, acc_bias^2) per body axis (0: none, and nothing is
+    drawn, so the other draws are those of a log without it).  ``truth`` is
     the true gyro calibration (default: :func:`random_calibration` with 1 % matrix errors).  ``config`` is a
     :class:`FlightConfig` or any config with a ``trajectory(rng)`` method: :class:`sim.motion.HandheldConfig`
     (hand-held motion with sustained linear acceleration), :class:`sim.motion.DroneConfig` (a multicopter).
@@ -161,7 +164,7 @@ def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration |
     log = simulate_imu(
         traj,
         GyroModel(truth, noise_std=gyro_noise * np.sqrt(cfg.rate), bias_rw=bias_rw),
-        AccelModel(noise_std=acc_noise),
+        AccelModel(noise_std=acc_noise, bias=acc_bias * rng.standard_normal(3) if acc_bias > 0 else np.zeros(3)),
         MagModel(noise_std=mag_noise) if with_mag else None,
         rng=rng,
     )

@@ -22,7 +22,7 @@ def flight():
 
 
 #: the error state without the velocity clone v_c (6:9), which equals v right after each update
-NO_CLONE = np.r_[0:6, 9:21]
+NO_CLONE = np.r_[0:6, 9:24]
 
 
 def _start(log, rng=3):
@@ -73,12 +73,12 @@ def test_step_and_run_are_one_implementation(flight, mode, jitter, update_rate):
 
 def test_clean_hand_held_flight_keeps_the_attitude(flight):
     """The control for the fault tests: a clean 30 s hand-held flight (|a| - g ~0.6 m/s^2 RMS, peaks of several
-    m/s^2).  Started from the truth: attitude error below 1 deg after the start-up (measured 0.60), inclination
-    below 0.7 deg (0.43).  Started 1 % off in every entry of D and 0.01 rad/s in b (what a 30 s hand-held log
+    m/s^2).  Started from the truth (the accelerometer's bias, zero here, still unknown to 0.05 m/s^2): attitude
+    error below 1 deg after the start-up (measured 0.65), median below 0.6 (0.50).  Started 1 % off in every entry of D and 0.01 rad/s in b (what a 30 s hand-held log
     cannot fix yet): below 6 deg (measured 4.5), median below 3.5 (2.8).  Every quaternion unit."""
     truth = flight.meta["true_calibration"]
     after = flight.t > 0.5
-    for start, bound, median in ((GyroCalibration(truth.matrix, truth.bias, np.diag([1e-6] * 12)), 1.0, 0.5),
+    for start, bound, median in ((GyroCalibration(truth.matrix, truth.bias, np.diag([1e-6] * 12)), 1.0, 0.6),
                                  (_start(flight), 6.0, 3.5)):
         ekf = GyroCalEKF(start, rate=100.0, mag_ref=MAG_REF)
         res = ekf.run(flight)
@@ -94,7 +94,7 @@ def test_filterpy_vocabulary_and_saver(flight):
     log = flight.slice(0, 300)
     ekf = GyroCalEKF(_start(log), rate=100.0, mag_ref=MAG_REF)
     assert isinstance(ekf, ExtendedKalmanFilter)
-    assert (ekf.dim_x, ekf.dim_z, ekf.dim_u) == (21, 3, 3)
+    assert (ekf.dim_x, ekf.dim_z, ekf.dim_u) == (24, 3, 3)
     # leave out the last update's arrays, the state dict, mag_ref (None during the start-up) and filterpy's
     # ``likelihood`` (GyroCalEKF does not keep it)
     saver = Saver(ekf, skip_private=True, ignore=("y", "z", "S", "SI", "K", "R", "state", "mag_ref", "likelihood", "start_turn"))
@@ -118,14 +118,15 @@ def test_filterpy_vocabulary_and_saver(flight):
             np.testing.assert_allclose(ekf.P_post, ekf.P, atol=1e-15)
     assert checked >= 25
     saver.to_array()
-    assert saver.x.shape == (len(log), 21, 1) and saver.P.shape == (len(log), 21, 21)
-    # x is the nominal state [rotation vector of q, v, v_c, vec(D), b]
+    assert saver.x.shape == (len(log), 24, 1) and saver.P.shape == (len(log), 24, 24)
+    # x is the nominal state [rotation vector of q, v, v_c, vec(D), b, ba]
     np.testing.assert_allclose(ekf.x[:3, 0], qt.to_rotvec(ekf.q), atol=1e-12)
     np.testing.assert_allclose(ekf.x[3:6, 0], ekf.velocity)
     np.testing.assert_allclose(ekf.x[9:18, 0], ekf.D.ravel())
-    np.testing.assert_allclose(ekf.x[18:, 0], ekf.b)
+    np.testing.assert_allclose(ekf.x[18:21, 0], ekf.b)
+    np.testing.assert_allclose(ekf.x[21:, 0], ekf.acc_bias)
     assert saver.calibration[-1].covariance.shape == (12, 12)
-    np.testing.assert_allclose(saver.calibration[-1].covariance, ekf.P[9:, 9:])
+    np.testing.assert_allclose(saver.calibration[-1].covariance, ekf.P[9:21, 9:21])
     np.testing.assert_allclose(ekf.attitude_std, np.sqrt(np.diag(ekf.P)[:3]))
 
 
@@ -148,7 +149,7 @@ def test_prior_and_properties():
     ekf.calibration = GyroCalibration(2 * D, np.ones(3), np.eye(12) * 1e-6, unit="deg/s")
     np.testing.assert_allclose(ekf.M @ (2 * D), np.eye(3), atol=1e-14)
     assert ekf.unit == "deg/s" and ekf.calibration.unit == "deg/s"
-    np.testing.assert_allclose(ekf.P[9:, 9:], np.eye(12) * 1e-6)
+    np.testing.assert_allclose(ekf.P[9:21, 9:21], np.eye(12) * 1e-6)
 
 
 def test_start_up_levels_and_turns_north():

@@ -110,15 +110,15 @@ def test_state_round_trip_in_a_fresh_process(round_trips, name):
 
 def test_state_is_plain_json_and_complete(flight):
     """``state`` is a dict of numbers, strings and lists (json round trip unchanged) with the configuration and
-    every field of the kernel state but the last interval's outcome; P is 21 x 21."""
+    every field of the kernel state but the last interval's outcome; P is 24 x 24."""
     ekf = GyroCalEKF(None, NOISE, rate=RATE, mag_ref=MAG_REF)
     ekf.run(flight.slice(0, 500))
     st = ekf.state
     assert json.loads(json.dumps(st)) == st
-    assert {"version", "unit", "rate", "noise", "options", "q", "v", "v_c", "D", "M", "b", "P", "mag_ref",
+    assert {"version", "unit", "rate", "noise", "options", "q", "v", "v_c", "D", "M", "b", "ba", "P", "mag_ref",
             "n_samples"} <= set(st)
     assert not {"last_acc_y", "last_flags", "last_S"} & set(st)
-    assert np.shape(st["P"]) == (21, 21) and np.shape(st["D"]) == (9,) and st["rate"] == RATE
+    assert np.shape(st["P"]) == (24, 24) and np.shape(st["D"]) == (9,) and st["rate"] == RATE
     assert st["noise"] == NOISE.to_dict() and st["options"]["mag_ref"] == list(MAG_REF)
 
 
@@ -137,9 +137,9 @@ def _bad_states(good):
         (edit(lambda st: st.pop("P")), "state: missing key(s) P"),
         (edit(lambda st: (st.pop("q"), st.pop("b"))), "state: missing key(s) b, q"),
         (edit(lambda st: st.update(extra=1)), "state: unknown key(s) extra"),
-        (edit(lambda st: st.update(version=99)), "state: version 99 is not 1"),
+        (edit(lambda st: st.update(version=99)), "state: version 99 is not 2"),
         (edit(lambda st: st.update(D=[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])), "state['D']: 6 numbers, expected 9"),
-        (edit(lambda st: st.update(P=np.eye(20).tolist())), "state['P']: 400 numbers, expected 441"),
+        (edit(lambda st: st.update(P=np.eye(20).tolist())), "state['P']: 400 numbers, expected 576"),
         (edit(lambda st: st.update(q="north")), "state['q']: not numbers"),
         (edit(lambda st: st["b"].__setitem__(1, math.nan)), "state['b']: not finite (NaN or inf)"),
         (edit(lambda st: st["v"].__setitem__(0, math.inf)), "state['v']: not finite (NaN or inf)"),
@@ -252,14 +252,15 @@ def test_step_with_the_gyro_alone(flight):
 
 def test_log_without_magnetometer(flight):
     """A log with no magnetometer at all: every interval uses the accelerometer; the inclination stays within
-    1.5 deg (measured 1.0); the heading, with nothing to refer it to, is free."""
+    2 deg (measured 1.53: the accelerometer's bias, unknown to 0.05 m/s^2, is a state; 1.0 without it); the
+    heading, with nothing to refer it to, is free."""
     log = ImuLog(flight.t, flight.gyro, flight.acc, None, truth=flight.truth)
     ekf = GyroCalEKF(None, rate=RATE)
     res = ekf.run(log)
     assert ekf.n_updates["mag"] == 0 and ekf.mag_ref is None
     assert res["acc_used"][res["update"]].all()
     incl = attitude_errors(res["quat"], log.truth["quat"])[1]
-    assert incl[log.t > 1].max() < 1.5
+    assert incl[log.t > 1].max() < 2.0
 
 
 # ---------------------------------------------------------------------------------------------------- hand-driven
