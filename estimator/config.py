@@ -25,8 +25,15 @@ class NoiseConfig:
     matrix_rw: random-walk density of each entry of D, 1/sqrt(s) (0: D constant);
     bias_rw: random-walk density of b, output unit/sqrt(s);
     acc_noise: accelerometer white noise, std per sample, m/s^2;
-    acc_bias: residual accelerometer bias and scale error, m/s^2 (a per-interval error of the velocity
-        increment; it keeps a rest from claiming a tilt better than the accelerometer's calibration);
+    acc_bias: accelerometer error that the bias state does not hold (scale error, misalignment, vibration
+        rectification), m/s^2 (a per-interval error of the velocity increment; it keeps a rest from claiming a
+        tilt better than the accelerometer's calibration);
+    acc_offset_std: 1-sigma of the accelerometer's bias at the start, m/s^2 per body axis (the bias is a state,
+        learnt as the sensor turns; ``acc_bias`` still covers the rest): 0.05 (5 mg, a factory-trimmed part
+        after soldering, or one calibrated by ``gyrocal calibrate``'s accelerometer section) was chosen on
+        BROAD's tuning trials among 0.03, 0.05 and 0.1 (0.1 let fast translation move it, trial 16 +1.5 deg);
+        in simulation it holds a true bias of 0.1 m/s^2 per axis (D NEES as for none); acc_offset_rw: its
+        random-walk density, m/s^2/sqrt(s);
     vel_std: stationary std of each world-frame velocity component, m/s (the Ornstein-Uhlenbeck prior that
         ties the tilt to gravity: linear acceleration is the derivative of a velocity this large);
     vel_tau: correlation time of the velocity, s;
@@ -57,6 +64,8 @@ class NoiseConfig:
     bias_rw: float = 2e-5
     acc_noise: float = 0.05
     acc_bias: float = 0.1
+    acc_offset_std: float = 0.05
+    acc_offset_rw: float = 1e-4
     vel_std: float = 0.5
     vel_tau: float = 0.3
     motion_tau: float = 2.0
