@@ -143,14 +143,18 @@ def offset_calibration(rng, low=0.01, high=0.02, bias=0.01, unit="rad/s"):
 
 def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration | None = None, rng=None,
                     gyro_noise=5e-4, bias_rw=1e-5, acc_noise=0.05, mag_noise=0.5, with_mag=True, acc_bias=0.0,
-                    **overrides):
+                    acc_scale=0.0, mag_wander=0.0, mag_wander_tau=2.0, **overrides):
     """A simulated flight log (:class:`initcal.ImuLog` with truth) for the online calibration filter.
 
     ``gyro_noise`` is the white noise density (rad/s/sqrt(Hz); per-sample std ``gyro_noise * sqrt(rate)``),
     ``bias_rw`` the bias random-walk density (rad/s/sqrt(s)), ``acc_noise`` (m/s^2) and ``mag_noise`` (uT) are
     per-sample standard deviations: the same meanings as :class:`estimator.config.NoiseConfig`.  ``acc_bias``
     (m/s^2): the accelerometer's constant bias is drawn N(0, acc_bias^2) per body axis (0: none, and nothing is
-    drawn, so the other draws are those of a log without it).  ``truth`` is
+    drawn, so the other draws are those of a log without it).  ``acc_scale`` (unitless): the accelerometer reads
+    ``(I + E) f`` with each entry of E drawn N(0, acc_scale^2) (scale and misalignment errors).  ``mag_wander``
+    (rad): the field's heading wanders by an Ornstein-Uhlenbeck angle of this std and correlation time
+    ``mag_wander_tau`` s about the vertical (an indoor field's inhomogeneity as the sensor moves through it).
+    Each extra error is drawn after everything else, and only when it is non-zero.  ``truth`` is
     the true gyro calibration (default: :func:`random_calibration` with 1 % matrix errors).  ``config`` is a
     :class:`FlightConfig` or any config with a ``trajectory(rng)`` method: :class:`sim.motion.HandheldConfig`
     (hand-held motion with sustained linear acceleration), :class:`sim.motion.DroneConfig` (a multicopter).
@@ -168,5 +172,21 @@ def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration |
         MagModel(noise_std=mag_noise) if with_mag else None,
         rng=rng,
     )
+    if acc_scale > 0:
+        log.acc = log.acc @ (np.eye(3) + acc_scale * rng.standard_normal((3, 3))).T
+    if mag_wander > 0 and log.mag is not None:
+        dt = np.diff(log.t, prepend=log.t[0])
+        phi = np.exp(-dt / mag_wander_tau)
+        kick = mag_wander * np.sqrt(1.0 - phi**2) * rng.standard_normal(len(dt))
+        psi = np.empty(len(dt))
+        psi[0] = mag_wander * rng.standard_normal()
+        for k in range(1, len(dt)):
+            psi[k] = phi[k] * psi[k - 1] + kick[k]
+        q = log.truth["quat"]
+        m_world = qt.rotate(q, log.mag)
+        c, s_ = np.cos(psi), np.sin(psi)
+        m_world = np.column_stack([c * m_world[:, 0] - s_ * m_world[:, 1], s_ * m_world[:, 0] + c * m_world[:, 1],
+                                   m_world[:, 2]])
+        log.mag = qt.rotate_inverse(q, m_world)
     log.meta["flight"] = cfg
     return log
