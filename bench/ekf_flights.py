@@ -5,7 +5,9 @@ Each flight (:mod:`sim.motion`) is a hand-held motion (``handheld``: OU-like bou
 (``drone``: take-off, dashes, climbs, hovers, yaw turns, tilt from the thrust), ``--minutes`` long at 100 Hz
 with the magnetometer (``sim.sensors.FIELD_NED``, noise 0.5 uT), gyro noise 5e-4 rad/s/sqrt(Hz), bias random
 walk 1e-5 rad/s/sqrt(s), accelerometer noise 0.05 m/s^2 (:func:`sim.flight.simulate_flight`'s defaults) and a
-constant accelerometer bias drawn N(0, ``--acc-bias``^2) per axis (default 0.05 m/s^2, a factory-trimmed part).  The
+constant accelerometer bias drawn N(0, ``--acc-bias``^2) per axis (default 0.05 m/s^2, a factory-trimmed part)
+and scale/misalignment errors N(0, ``--acc-scale``^2) per entry (default 0.005); ``--motion FIELD=VALUE`` changes
+the motion (``--motion acc_rms=1.1 --motion vel_tau=0.35``: the BROAD tuning trials' median hand-held motion).  The
 true D is 1-2 % off I in every entry (random sign and size, :func:`sim.flight.offset_calibration`), the true
 b 0.01 rad/s N(0, 1) per axis.  The simulated log is written as the CSV a user would have
 (``t,gx,gy,gz,ax,ay,az,mx,my,mz``) and run through the command with the start a user of a 1-2 % calibration
@@ -30,11 +32,12 @@ and the same flights for every filter and setting.
 
     python bench/ekf_flights.py [--flights 20] [--minutes 10] [--jobs 2] [--kinds handheld,drone]
                                 [--smoother-flights K | --no-smoother] [--extra-args="..."] [--seed 0]
-                                [--acc-bias 0.05] [--start-std 0.015]
+                                [--acc-bias 0.05] [--acc-scale 0.005] [--motion FIELD=VALUE ...] [--start-std 0.015]
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import tempfile
 from dataclasses import dataclass
@@ -89,10 +92,12 @@ def score(run, log, d0):
 
 def run_flight(job):
     """(kind, index, seed, minutes, with_smoother, extra_args, start_std) -> dict with the flight's results."""
-    kind, i, seed, minutes, with_smoother, extra, start_std, acc_bias = job
+    kind, i, seed, minutes, with_smoother, extra, start_std, acc_bias, acc_scale, motion = job
     rng = np.random.default_rng([seed, list(KINDS).index(kind), i])
     truth = offset_calibration(rng)
-    log = simulate_flight(KINDS[kind](duration=60.0 * minutes), truth=truth, rng=rng, acc_bias=acc_bias)
+    fields = {f.name for f in dataclasses.fields(KINDS[kind])}
+    config = KINDS[kind](duration=60.0 * minutes, **{k: v for k, v in motion.items() if k in fields})
+    log = simulate_flight(config, truth=truth, rng=rng, acc_bias=acc_bias, acc_scale=acc_scale)
     d0 = float(np.linalg.norm(np.eye(3) - truth.matrix))
     out = {"kind": kind, "i": i, "d0": d0}
     with tempfile.TemporaryDirectory() as tmp:
@@ -159,18 +164,29 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--acc-bias", type=float, default=0.05,
                     help="1-sigma of the simulated accelerometer's constant bias per axis, m/s^2 (default 0.05)")
+    ap.add_argument("--acc-scale", type=float, default=0.005,
+                    help="1-sigma of each entry of the simulated accelerometer's scale/misalignment error (default "
+                         "0.005)")
+    ap.add_argument("--motion", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a field of the motion's config (HandheldConfig or DroneConfig), e.g. acc_rms=1.1")
     ap.add_argument("--start-std", type=float, default=0.015,
                     help="1-sigma of the start's D entries given with --init (default 0.015; 0: no --init)")
     add_common_options(ap, os.path.join(HERE, "results", "ekf_flights.txt"))
     a = ap.parse_args(argv)
     kinds = a.kinds.split(",")
     n_smooth = 0 if a.no_smoother else (a.flights if a.smoother_flights is None else a.smoother_flights)
-    jobs = [(k, i, a.seed, a.minutes, i < n_smooth, list(a.extra_args or []), a.start_std, a.acc_bias)
+    motion = {}
+    for item in a.motion:
+        key, _, value = item.partition("=")
+        motion[key] = float(value)
+    jobs = [(k, i, a.seed, a.minutes, i < n_smooth, list(a.extra_args or []), a.start_std, a.acc_bias, a.acc_scale,
+             motion)
             for k in kinds for i in range(a.flights)]
     extra = " " + " ".join(a.extra_args) if a.extra_args else ""
     lines = [f"Simulated flights, {code_version()}: {a.flights} x {a.minutes:g} min of each of {', '.join(kinds)}, "
              f"100 Hz, magnetometer on, true D 1-2 % off I per entry, accelerometer bias N(0, {a.acc_bias:g}^2) "
-             f"m/s^2 per axis, seed {a.seed}; `gyrocal refine flight.csv "
+             f"m/s^2 per axis and scale/misalignment N(0, {a.acc_scale:g}^2) per entry, motion "
+             f"{motion or 'default'}, seed {a.seed}; `gyrocal refine flight.csv "
              f"--out CAL2.json --attitude-out ATT.csv{extra}` (EKF) and with --smoother on the first {n_smooth} "
              f"of each kind; start D = I, b = 0 with sigma {a.start_std:g} per entry of D via --init "
              f"(0: the command's default prior); --profile handheld / vehicle (drone).",

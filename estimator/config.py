@@ -34,6 +34,12 @@ class NoiseConfig:
         BROAD's tuning trials among 0.03, 0.05 and 0.1 (0.1 let fast translation move it, trial 16 +1.5 deg);
         in simulation it holds a true bias of 0.1 m/s^2 per axis (D NEES as for none); acc_offset_rw: its
         random-walk density, m/s^2/sqrt(s);
+    acc_matrix_std: 1-sigma of each entry of the accelerometer's scale and misalignment error E (it reads
+        (I + E) f), unitless: considered, not estimated (gravity is D's reference, so D is no better than the
+        accelerometer's calibration; the covariance of D includes it).  0.003 (a factory-calibrated part's
+        residual) was chosen on BROAD's tuning trials among 0.002, 0.003, 0.005 (0.005 cost 0.2 deg on their
+        mean, in heading); a simulated accelerometer 0.5 % off in every entry then gives a D NEES inside its
+        band, one 0.3 % off a conservative one;
     vel_std: stationary std of each world-frame velocity component, m/s (the Ornstein-Uhlenbeck prior that
         ties the tilt to gravity: linear acceleration is the derivative of a velocity this large);
     vel_tau: correlation time of the velocity, s;
@@ -65,6 +71,7 @@ class NoiseConfig:
     acc_noise: float = 0.05
     acc_bias: float = 0.1
     acc_offset_std: float = 0.05
+    acc_matrix_std: float = 0.003
     acc_offset_rw: float = 1e-4
     vel_std: float = 0.5
     vel_tau: float = 0.3

@@ -7,7 +7,7 @@ tuning constant in one array ``p`` (:data:`PARAMS`, filled from :class:`estimato
 :class:`estimator.config.EKFOptions`).  Frames and units: world NED, body = sensor frame; ``q`` body->NED,
 scalar first; gyro in its output unit, accelerometer m/s^2, magnetometer any unit, time s.
 
-Error state (24), the state of ``P``::
+Error state (33), the state of ``P``::
 
     eps (0:3)    world-frame attitude error, rad:      q_true = exp(eps) ⊗ q
     v   (3:6)    world-frame velocity, m/s (NED)
@@ -15,6 +15,8 @@ Error state (24), the state of ``P``::
     d   (9:18)   vec(D_true - D), row-major
     db  (18:21)  b_true - b
     dba (21:24)  ba_true - ba, the accelerometer's bias, m/s^2, body frame (f_true = f - ba)
+    e   (24:33)  vec(E), the accelerometer's scale and misalignment error, row-major (it reads (I + E) f):
+                 a Schmidt consider state (prior ``acc_matrix_std``, never updated, E = 0 nominally)
 
 Per sample (raw gyro ``u``, step ``dt``; :func:`predict`)::
 
@@ -35,13 +37,17 @@ Per update interval of length ``T`` (:func:`close_interval`):
 * accelerometer (every interval with samples): the world-frame velocity increment it measures, through the
   nominal attitudes ``R_k``, against the velocity states::
 
-      y = F + g_ned T_a  -  (v - v_c),   F = sum_k R_k (f_k - ba) dt_k,   H = [[F]x, I3, -I3, 0, 0, C],
-      C = sum_k R_k dt_k,   R = (acc_noise^2 sum dt_k^2 + (acc_bias T_a)^2) I3
+      y = F + g_ned T_a  -  (v - v_c),   F = sum_k R_k (f_k - ba) dt_k,   H = [[F]x, I3, -I3, 0, 0, C, G],
+      C = sum_k R_k dt_k,   G[i, 3j + l] = sum_k R_k[i, j] (f_k - ba)[l] dt_k,
+      R = (acc_noise^2 sum dt_k^2 + (acc_bias T_a)^2) I3
 
   The accelerometer's bias ``ba`` (prior ``acc_offset_std``, random walk ``acc_offset_rw``) is a state: a
   constant bias turns with the sensor, so as white noise it would look like tilt errors that follow the
   rotation, and leak into D.  ``acc_bias`` is what remains per interval (scale error, misalignment,
-  vibration rectification).
+  vibration rectification).  The accelerometer's scale and misalignment errors ``E`` are considered, not
+  estimated: gravity is the reference D is learnt against, so D can be no better than the accelerometer's
+  calibration (its antisymmetric part, a rotation between the two sensors, is not observable at all), and the
+  covariance of D says so.
 
   Linear acceleration is the derivative of a bounded velocity: it is absorbed by ``v`` as far as the OU prior
   allows, and only the part that persists (a tilt error makes ``v`` grow by ``g`` per second per rad) corrects
@@ -82,16 +88,17 @@ except ImportError:  # pragma: no cover - numba is a dependency
             return args[0]
         return lambda f: f
 
-NX = 24  #: size of the error state
-ATT, VEL, VCL, MAT, BIA, ACB = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 18), slice(18, 21),
-                                slice(21, 24))
+NX = 33  #: size of the error state
+ATT, VEL, VCL, MAT, BIA, ACB, ACM = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 18), slice(18, 21),
+                                     slice(21, 24), slice(24, 33))
+N_CONSIDER = 24  #: error states from here on are consider states: never updated
 
 #: name -> size of each field of the state vector ``s``, in order.
 _FIELDS = [
     ("q", 4), ("v", 3), ("v_c", 3), ("D", 9), ("M", 9), ("b", 3), ("ba", 3), ("P", NX * NX),
     # the open update interval
     ("S", 36), ("S_dt", 36), ("Q_att", 9), ("T", 1), ("n", 1),
-    ("dv", 3), ("acc_C", 9), ("acc_dt2", 1), ("acc_T", 1), ("acc_n", 1), ("acc_since", 1),
+    ("dv", 3), ("acc_C", 9), ("acc_G", 27), ("acc_dt2", 1), ("acc_T", 1), ("acc_n", 1), ("acc_since", 1),
     ("mag_sum", 3), ("mag_n", 1), ("mag_bad", 1), ("gyro_sum", 3), ("rate_sum", 1), ("rest_all", 1),
     # rest detector (low-passed rate rad/s and specific force m/s^2, time steady s)
     ("motion_scale", 1), ("rest_lp_w", 3), ("rest_lp_a", 3), ("rest_time", 1), ("rest_seeded", 1),
@@ -348,6 +355,9 @@ def accumulate(s, p, acc, has_acc, mag, has_mag, dt):
             for i in range(3):
                 for j in range(3):
                     s[O_acc_C + 3 * i + j] += R[i, j] * h
+                    s[O_acc_G + 9 * i + 3 * j] += R[i, j] * c0 * h
+                    s[O_acc_G + 9 * i + 3 * j + 1] += R[i, j] * c1 * h
+                    s[O_acc_G + 9 * i + 3 * j + 2] += R[i, j] * c2 * h
             s[O_acc_dt2] += h * h
             s[O_acc_T] += h
             s[O_acc_n] += 1.0
@@ -452,7 +462,7 @@ def _kalman_update(s, H, y, R, mask, chi2_gate):
         down = True
     # K = P H^T S^-1 = HP^T S^-1, masked rows zero
     K = np.zeros((NX, m))
-    for i in range(NX):
+    for i in range(N_CONSIDER):
         if mask[i]:
             for j in range(m):
                 acc = 0.0
@@ -734,6 +744,8 @@ def close_interval(s, p):
             H[i, 6 + i] = -1.0
             for j in range(3):
                 H[i, 21 + j] = s[O_acc_C + 3 * i + j]
+            for j in range(9):
+                H[i, 24 + j] = s[O_acc_G + 9 * i + j]
         R = np.eye(3) * (p[P_acc_noise] ** 2 * s[O_acc_dt2] + (p[P_acc_bias] * Ta) ** 2)
         mask = np.ones(NX, dtype=np.bool_)
         nis, down = _kalman_update(s, H, y, R, mask, p[P_chi2_acc])
@@ -800,6 +812,8 @@ def _open_interval(s):
         s[O_gyro_sum + i] = 0.0
     for i in range(9):
         s[O_acc_C + i] = 0.0
+    for i in range(27):
+        s[O_acc_G + i] = 0.0
     s[O_acc_dt2] = 0.0
     s[O_acc_T] = 0.0
     s[O_acc_n] = 0.0

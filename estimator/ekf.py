@@ -8,8 +8,9 @@ is the project's one convention (:mod:`initcal.model`)::
 
     raw = D @ omega + b,    omega = inv(D) @ (raw - b)
 
-filterpy vocabulary: ``x`` (24, 1) the nominal state ``[rotation vector of q (rad), v, v_c, vec(D), b, ba]``
-(``ba`` the accelerometer's bias, m/s^2, body frame); ``P`` the covariance of the error state ``[eps, v, v_c, d, db, dba]`` at the current sample; ``predict`` (one gyro
+filterpy vocabulary: ``x`` (33, 1) the nominal state ``[rotation vector of q (rad), v, v_c, vec(D), b, ba, vec(E)]``
+(``ba`` the accelerometer's bias, m/s^2, body frame; ``E`` its scale and misalignment error, a consider
+state, always 0); ``P`` the covariance of the error state ``[eps, v, v_c, d, db, dba, e]`` at the current sample; ``predict`` (one gyro
 sample), ``update`` (close the open update interval: accelerometer, rest and magnetometer updates),
 ``x_prior``/``P_prior`` (after the last prediction), ``x_post``/``P_post`` (after the last update), ``y``,
 ``S``, ``SI`` (the last accelerometer update), ``log_likelihood``, ``mahalanobis``; ``filterpy.common.Saver``
@@ -33,7 +34,7 @@ from initcal.model import GyroCalibration
 from . import core
 from .config import EKFOptions, NoiseConfig, config_from_dict, factory_prior
 
-STATE_VERSION = 2
+STATE_VERSION = 3
 #: the kernel's counters: CAL.json's diagnostics under these names, ``n_updates`` without the ``n_``
 _COUNTERS = ("n_samples", "n_intervals", "n_acc", "n_acc_downweighted", "n_mag", "n_mag_rejected", "n_mag_forced",
              "n_rest", "n_mag_new_ref")
@@ -42,9 +43,10 @@ _OUTCOME = {"last_acc_y", "last_acc_nis", "last_mag_y", "last_mag_nis", "last_fl
 
 
 def _nominal(s):
-    """filterpy's ``x`` of a kernel state ``s``: [rotation vector of q, v, v_c, vec(D), b, ba] as (24, 1)."""
+    """filterpy's ``x`` of a kernel state ``s``: [rotation vector of q, v, v_c, vec(D), b, ba, vec(E) = 0] as
+    (33, 1) (E, the accelerometer's scale and misalignment error, is a consider state: nominally zero)."""
     part = lambda name: s[core.LAYOUT[name][0]:core.LAYOUT[name][0] + core.LAYOUT[name][1]]  # noqa: E731
-    return np.concatenate([qt.to_rotvec(part("q")), part("v"), part("v_c"), part("D"), part("b"), part("ba")])[:, None]
+    return np.concatenate([qt.to_rotvec(part("q")), part("v"), part("v_c"), part("D"), part("b"), part("ba"), np.zeros(9)])[:, None]
 
 
 class EKFResult(TypedDict):
@@ -118,6 +120,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self._view("motion_scale")[:] = 1.0
         self._set_calibration(cal)
         self._P_internal()[core.ACB, core.ACB] = np.eye(3) * self.noise.acc_offset_std ** 2
+        self._P_internal()[core.ACM, core.ACM] = np.eye(9) * self.noise.acc_matrix_std ** 2
         self._p = np.zeros(len(core.PARAMS))
         self._fill_params(mag_norm=None)
         self._zero3 = np.zeros(3)
@@ -185,7 +188,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         Keys: ``version``, ``unit`` (the gyro's), ``rate``, ``noise`` and ``options`` (the configuration),
         ``params`` (the kernel's constants derived from them, as used), and one key per field of
         :data:`estimator.core.LAYOUT` (attitude ``q``, ``v``, ``v_c``, ``D``, ``M``,
-        ``b``, ``ba``, ``P`` (24x24 as a list of rows), the open interval's sums, the rest detector, the reference
+        ``b``, ``ba``, ``P`` (33x33 as a list of rows), the open interval's sums, the rest detector, the reference
         field and disturbance timers, the start-up sums, the counters).  Setting it validates keys, shapes and
         finiteness and raises ``ValueError`` naming the first problem.
         """
@@ -305,12 +308,12 @@ class GyroCalEKF(ExtendedKalmanFilter):
 
     @property
     def x(self):
-        """Nominal state (24, 1): rotation vector of q (rad), v, v_c (m/s), vec(D) row-major, b, ba (m/s^2)."""
+        """Nominal state (33, 1): rotation vector of q (rad), v, v_c (m/s), vec(D) row-major, b, ba (m/s^2)."""
         return _nominal(self._s)
 
     @property
     def P(self):
-        """Covariance of the error state at the current sample (24, 24), a copy; assignable."""
+        """Covariance of the error state at the current sample (33, 33), a copy; assignable."""
         return core.covariance_now(self._s, self._p)
 
     @P.setter
@@ -455,22 +458,22 @@ class GyroCalEKF(ExtendedKalmanFilter):
 
     @property
     def x_prior(self):
-        """Nominal state after the last prediction (= the current one), (24, 1)."""
+        """Nominal state after the last prediction (= the current one), (33, 1)."""
         return self.x
 
     @property
     def P_prior(self):
-        """Covariance after the last prediction (= the current one), (24, 24)."""
+        """Covariance after the last prediction (= the current one), (33, 33)."""
         return self.P
 
     @property
     def x_post(self):
-        """Nominal state right after the last update, (24, 1)."""
+        """Nominal state right after the last update, (33, 1)."""
         return _nominal(self._post)
 
     @property
     def P_post(self):
-        """Covariance right after the last update, (24, 24)."""
+        """Covariance right after the last update, (33, 33)."""
         return self._post[core.O_P:core.O_P + core.NX ** 2].reshape(core.NX, core.NX).copy()
 
     def _measurements(self, acc, mag):

@@ -169,7 +169,6 @@ NOT_MET = {
     "gyro_spikes": "15 s after: 27.7 deg (inclination 10.2); D ends 5.0 % off (16 sigma of its start)",
     "stuck_axis": "15 s after: 65 deg (inclination 62): the tilt does not come back within 50 s; D 16 % off",
     "dropped": "15 s after: 11.8 deg (inclination 6.5); D 3.9 % off (12 sigma)",
-    "shaking": "15 s after: 1.02 deg against 0.90; D 1.0 % off (3.2 sigma)",
     "taps": "15 s after: 1.48 deg against 0.90 (inclination 1.46)",
 }
 
