@@ -5,7 +5,7 @@ A simulated hand-held flight (:func:`sim.flight.simulate_flight` with :class:`si
 Hz, 9-axis, |a| - g ~0.6 m/s^2 RMS, rests every 20-60 s) of ``--minutes`` minutes is filtered by
 :meth:`estimator.GyroCalEKF.run` (the compiled core), fed one update interval (rate / update_rate samples) at
 a time -- a continued run takes its first step from the last sample it processed, so the pieces are one run --
-and after every interval the 21x21 covariance ``P`` is checked: all entries finite; ``max|P - P^T| <= 1e-12
+and after every interval the 33x33 covariance ``P`` is checked: all entries finite; ``max|P - P^T| <= 1e-12
 max|P|``; the 18x18 block without the velocity clone v_c (which equals v right after each update, so ``P``
 itself is singular) has a Cholesky factor and a smallest eigenvalue > 0, and ``P``'s smallest eigenvalue is
 not below ``-1e-12 max|P|``.  Every per-sample quaternion must have ``| |q| - 1 | < 1e-12``.  The attitude
@@ -32,7 +32,7 @@ NO_CLONE = np.r_[0:6, 9:21]
 
 
 class CovarianceWatch:
-    """Checks of the 21x21 covariance ``P``: :meth:`check` raises AssertionError (or LinAlgError) at once when
+    """Checks of the 33x33 covariance ``P``: :meth:`check` raises AssertionError (or LinAlgError) at once when
     ``P`` is not finite, not symmetric (``max|P - P^T| > 1e-12 max|P|``), not positive semi-definite (smallest
     eigenvalue below ``-1e-12 max|P|``) or, without the clone's rows and columns, not positive definite (no
     Cholesky factor, smallest eigenvalue <= 0).  ``checks`` counts the checks, ``worst_asym`` is the largest

@@ -33,6 +33,10 @@ def add_arguments(p):
     p.add_argument("--out", required=True, metavar="CAL2.json", help="where to write the refined calibration")
     p.add_argument("--attitude-out", metavar="ATT.csv", default=None,
                    help="also write the attitude: t,qw,qx,qy,qz (body->NED)")
+    p.add_argument("--acc-cal", default="init", metavar="init|none|CAL.json",
+                   help="accelerometer calibration applied before filtering: the \"accelerometer\" section of the "
+                        "--init file when it has one (init, default: D was calibrated against that accelerometer), "
+                        "none, or another CAL.json's section")
     p.add_argument("--profile", default="handheld", choices=["handheld", "vehicle", "bench"],
                    help="motion model: handheld (default: velocity within ~0.5 m/s), vehicle (a few m/s held "
                         "for seconds) or bench (a calibration session on a table); see estimator.NoiseConfig")
@@ -131,6 +135,11 @@ def run(args):
                       f"model (--profile, --vel-std, --vel-tau) and the magnetic disturbance detection replace it",
                       file=__import__("sys").stderr)
     log.validate(getattr(args, "max_gap", None), source=args.log)
+    acc_cal, acc_note = _accelerometer_calibration(args)
+    if acc_cal is not None:
+        log = acc_cal.apply(log)
+        if not args.quiet:
+            print(acc_note)
     marks.append((time.perf_counter(), time.process_time()))  # read
     if not np.any(np.all(np.isfinite(log.acc), axis=1)):
         raise UnobservableError(f"{args.log}: no accelerometer data: nothing constrains the attitude or the "
@@ -220,7 +229,8 @@ def run(args):
     att_text = None
     if args.attitude_out:
         att_text = _attitude_csv(res["t"], res["quat"])
-    write_text(args.out, cal.to_json(source={"log": os.path.abspath(args.log), "samples": len(log)}))
+    extra = {"accelerometer": acc_cal.to_dict()} if acc_cal is not None else {}
+    write_text(args.out, cal.to_json(source={"log": os.path.abspath(args.log), "samples": len(log)}, **extra))
     if att_text is not None:
         write_text(args.attitude_out, att_text)
     marks.append((time.perf_counter(), time.process_time()))  # write
@@ -251,6 +261,36 @@ def run(args):
         marks.append((time.perf_counter(), time.process_time()))  # report
         _print_timings(marks)
     return 0
+
+
+def _accelerometer_calibration(args):
+    """(AccelCalibration or None, note) for ``--acc-cal init|none|FILE``: ``init`` takes the ``--init`` file's
+    "accelerometer" section when there is one (the file ``gyrocal calibrate`` wrote: its D was fitted against
+    that calibrated accelerometer, and the filter learns D against the accelerometer too)."""
+    import json
+
+    from initcal import accelcal
+    from initcal.errors import InputError
+
+    choice = args.acc_cal
+    if choice == "none" or (choice == "init" and not args.init):
+        return None, ""
+    path = args.init if choice == "init" else choice
+    try:
+        with open(path, encoding="utf-8") as fh:
+            doc = json.load(fh)
+    except OSError as exc:
+        raise InputError(f"--acc-cal {path}: cannot read: {exc.strerror or exc}") from None
+    except ValueError as exc:
+        raise InputError(f"--acc-cal {path}: not JSON: {exc}") from None
+    if "accelerometer" not in doc:
+        if choice == "init":
+            return None, ""
+        raise InputError(f'--acc-cal {path}: no "accelerometer" section')
+    try:
+        return accelcal.AccelCalibration.from_dict(doc["accelerometer"]), f"accelerometer: calibration from {path}"
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(f'--acc-cal {path}: no usable "accelerometer" section ({exc})') from None
 
 
 def _print_timings(marks):
