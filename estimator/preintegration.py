@@ -109,13 +109,17 @@ def preintegrate(t, gyro, D, b, knots, step) -> Preintegrated:
     return Preintegrated(sub[:, -1], sub_jac[:, -1].copy(), sub, sub_jac)
 
 
-def velocity_increments(t, acc, pre: Preintegrated, knots, step):
+def velocity_increments(t, acc, pre: Preintegrated, knots, step, error_jacobian=False):
     """The accelerometer over each knot interval as a velocity increment in the frame of the interval's first
     knot: ``F_k = T_k mean_j R(sub_kj) f_j`` over the interval's finite samples (m/s), its Jacobian ``JF_k``
     (3x12) with respect to theta (through the sub-knot rotations), the count ``n_k`` and the interval's length
     ``T_k`` (s).  With every sample present ``F_k = sum_j R(sub_kj) f_j dt_j``; missing samples (NaN rows, a
     slower accelerometer) are bridged by the mean of the others, as the EKF's interval sums are.  The
-    world-frame increment is then ``R(q_k) F_k + g_ned T_k``."""
+    world-frame increment is then ``R(q_k) F_k + g_ned T_k``.
+
+    ``error_jacobian``: also return ``-dF_k / d[vec(E), ba]`` (3x12): the accelerometer's scale/misalignment
+    error E (it reads ``(I + E) f + ba``, E row-major) and its bias ba, m/s^2 (the EKF's consider and bias
+    states), ``G_k[i, 3j + l] = T_k mean_s R(sub)_ij f_l`` and ``C_k = T_k mean_s R(sub)``."""
     grid = IntervalGrid.of(t, knots, step)
     f = acc[grid.idx]
     ok = grid.valid & np.all(np.isfinite(f), axis=-1)
@@ -127,7 +131,11 @@ def velocity_increments(t, acc, pre: Preintegrated, knots, step):
     F = np.einsum("nsij,nsj->ni", R, f) * scale
     # R(sub Exp(phi)) f = R(sub) (f - [f]x phi)
     JF = -np.einsum("nsij,nsjk,nskl->nil", R, qt.skew(f), pre.sub_jac[:, 1:]) * scale[:, :, None]
-    return F, JF, n, T
+    if not error_jacobian:
+        return F, JF, n, T
+    G = np.einsum("nsij,nsl->nijl", R, f).reshape(len(T), 3, 9) * scale[:, :, None]
+    C = np.einsum("nsij,ns->nij", R, ok.astype(float)) * scale[:, :, None]
+    return F, JF, n, T, np.concatenate([G, C], axis=2)
 
 
 def knot_windows(knots, n):

@@ -331,6 +331,9 @@ class _Linearised:
     n_acc: np.ndarray
     n_mag: np.ndarray
     mag_white: np.ndarray | None = None  #: heading mode: the white part of each knot's heading noise, rad
+    #: d(whitened accelerometer residual)/d[vec(E), ba] per interval (K-1, 3, 12): the accelerometer's scale and
+    #: misalignment error and its bias, which the smoother does not estimate but whose uncertainty it carries
+    acc_err: np.ndarray | None = None
 
 
 def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: WindowPrior, W, gauge_w, rest,
@@ -350,7 +353,7 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
                       (1.0 / (cfg.gyro_noise * np.sqrt(dts)))[:, None]])
     # motion: the accelerometer's velocity increment and the Ornstein-Uhlenbeck velocity prior (the EKF's)
     Rb = qt.to_matrix(lin.qbar)
-    F, JF, n_acc, T = velocity_increments(t, log.acc, pre, knots, step)
+    F, JF, n_acc, T, GC = velocity_increments(t, log.acc, pre, knots, step, error_jacobian=True)
     phi = np.exp(-T / cfg.vel_tau)
     sig_a = np.sqrt(cfg.acc_noise**2 * T**2 / np.maximum(n_acc, 1) + (cfg.acc_bias * T) ** 2)
     w_acc = np.where(n_acc > 0, 1.0 / sig_a, 0.0)
@@ -399,7 +402,9 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
                   gauge_u=Rb[0].T @ np.array([0.0, 0.0, 1.0]), gauge_w=gauge_w,
                   robust=[cfg.acc_robust, lam], rw_e=np.diff(lin.b, axis=0),
                   rw_w=1.0 / (cfg.bias_rw * np.sqrt(seg_dt)) if grid.S > 1 else np.zeros(0))
-    return _Linearised(blocks, pre, qs, n_acc, n_mag, white)
+    # whitened accelerometer residuals' sensitivity to the accelerometer's own errors (consider terms)
+    acc_err = w_acc[:, None, None] * (Rb[:-1] @ GC)
+    return _Linearised(blocks, pre, qs, n_acc, n_mag, white, acc_err)
 
 
 def _mag_col(lz: _Linearised, mag: _Mag, name):
@@ -550,7 +555,9 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
     if rm is not None:
         used = lz.n_mag > 0
         w_m = used * inl_m * (lam * irls_weight(np.sum(rm**2, axis=1), _mag_col(lz, mag, "c"), opts.loss) + 1 - lam)
-    cov, info, cstats = _covariance(problem, x, p, lz, W, gauge_w, fixed, (rg, ra, ro, rr, rm), rest, grid, mag)
+    consider = np.r_[np.full(9, cfg.acc_matrix_std), np.full(3, cfg.acc_offset_std)]
+    cov, info, cstats = _covariance(problem, x, p, lz, W, gauge_w, fixed, (rg, ra, ro, rr, rm), rest, grid, mag,
+                                    consider)
     stats.update(cstats)
     stats["rest_intervals"] = int(rest.sum())
     stats["outliers"] = {"motion": int(np.sum(inl_o < 1)), "mag": int(np.sum((inl_m == 0) & (lz.n_mag > 0))),
@@ -562,14 +569,16 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
 
 
 def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, residuals, rest, grid: _Grid,
-                mag: _Mag):
+                mag: _Mag, consider_std=None):
     """Marginal covariance of (D, b at the end) and information of (last attitude, last velocity, D, b) for the
     next window, from the Gauss-Newton Hessian at the optimum (module docstring).
 
     Each residual group g (gyro, acc, motion, rest, mag, bias_rw) has ``s_g = chi2_g / (m_g - p_g)``, its
     chi-square per degree of freedom: ``m_g`` residuals, ``p_g = tr(H^-1 H_g)`` the parameters they determine
     (estimated with Rademacher probes).  Where ``s_g > 1`` the noise of that group was understated and the
-    covariance of the estimate is the sandwich ``H^-1 (sum_g s_g H_g + H_prior) H^-1``.  Returns (cov 12x12,
+    covariance of the estimate is the sandwich ``H^-1 (sum_g s_g H_g + H_prior) H^-1``.  ``consider_std`` (12,):
+    1-sigma of the accelerometer's errors [vec(E), ba] that the smoother does not estimate; their effect on the
+    estimate is added.  Returns (cov 12x12,
     info 18x18, stats)."""
     n = problem.x.size
     S = grid.S
@@ -648,12 +657,22 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
     sel = np.r_[0:15, 15 + 3 * (S - 1): 15 + 3 * S]  # last attitude, last velocity, D, the last segment's b
     C = cov_w[np.ix_(sel, sel)]
     C = 0.5 * (C + C.T)
+    reported = C[6:, 6:].copy()
+    if consider_std is not None and lz.acc_err is not None and "acc" in Jg:
+        # the accelerometer's scale/misalignment error and bias are not estimated but uncertain (Schmidt, as the
+        # EKF's consider state): the estimate moves by -H^-1 J^T dr/dc per unit of them, and the reported
+        # covariance gains that times their variance (not the information handed to the next window, which
+        # would count the same error once per window)
+        Dr = lz.acc_err.reshape(-1, 12)
+        if Dr.shape[0] == Jg["acc"].shape[0]:
+            Uc = solve(np.asarray(Jg["acc"].T @ Dr)[order])[len(nuis):][sel[6:]]
+            reported += (Uc * np.asarray(consider_std, dtype=float) ** 2) @ Uc.T
     total = sum(c for c, _ in chi.values())
     dof_all = sum(m for _, m in chi.values()) + np.linalg.matrix_rank(Hp_local) - len(order)
     stats = {"chi2": groups, "chi2_dof": total / max(dof_all, 1),
              "cov_scale": max(max(g["s"] for g in groups.values()), 1.0)}
     info = np.linalg.inv(C)
-    return C[6:, 6:], 0.5 * (info + info.T), stats
+    return 0.5 * (reported + reported.T), 0.5 * (info + info.T), stats
 
 
 def _after_startup(log, quat, theta, window=5.0, jump_deg=5.0):
@@ -690,17 +709,24 @@ def ekf_initial(log, prior, cfg, mag_field_ned=None, mag_mode="heading", options
 
 
 def smooth_after_ekf(log, start, noise, ekf_quat, ekf_calibration, mag_field_ned=None, use_mag=True,
-                     knot_interval=0.1, mag_mode=None, options=None):
+                     knot_interval=0.1, mag_mode=None, options=None, acc_bias=None, acc_bias_std=None):
     """The ``gyrocal refine --smoother`` step: :func:`smooth` from the EKF's attitude ``ekf_quat`` (N, 4) and
     linearised first about its final calibration, with the EKF's starting calibration ``start`` as the prior.
     ``options``: the EKF's :class:`EKFOptions` (its rest detector, magnetometer gates and ``mag_mode``);
     ``mag_mode`` overrides it (``"heading"``, ``"field"``, ``"off"``; default heading); ``mag_field_ned`` the
-    reference field (heading mode: its heading is north, its norm and dip gate the samples).
+    reference field (heading mode: its heading is north, its norm and dip gate the samples).  ``acc_bias``
+    (3,) m/s^2, body frame: the EKF's estimate of the accelerometer's bias, removed from the accelerometer
+    before smoothing (the smoother has no state for it); ``acc_bias_std`` its 1-sigma (scalar, m/s^2), which
+    replaces ``noise.acc_offset_std`` as the bias's consider uncertainty.
 
     A non-converged solve becomes :class:`~initcal.errors.UnobservableError` (exit status 3, nothing written).
     """
     if not use_mag and log.mag is not None:
         log = dataclasses.replace(log, mag=None)
+    if acc_bias is not None:
+        log = dataclasses.replace(log, acc=np.asarray(log.acc, dtype=float) - np.asarray(acc_bias, dtype=float))
+        if acc_bias_std is not None:
+            noise = dataclasses.replace(noise, acc_offset_std=float(acc_bias_std))
     try:
         res = smooth(log, start, noise, attitude_init=ekf_quat, linearize_about=ekf_calibration,
                      mag_field_ned=mag_field_ned, knot_interval=knot_interval, mag_mode=mag_mode, options=options)

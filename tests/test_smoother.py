@@ -172,14 +172,15 @@ def test_hand_held_flight_error_is_inside_its_covariance(flight):
 
 def test_entries_the_log_cannot_inform_keep_their_prior_sigma():
     """A hand-held flight that hardly turns about the body z axis: D's third column is not excited; its
-    entries keep (about) their prior sigma, the others are learnt, and the error is still inside the
+    entries keep (about) their prior sigma, the others are learnt (below 0.65 of it: measured 0.39-0.58, the
+    floor set by the accelerometer's errors the covariance carries), and the error is still inside the
     covariance."""
     log, truth = _handheld(7, 120.0, _NoYaw)
     res = smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED)
     ratio = res.calibration.std / PRIOR.std
     weak = [2, 5, 8]  # D_xz, D_yz, D_zz
     assert np.all(ratio[weak] > 0.5), ratio
-    assert np.all(np.delete(ratio[:9], weak) < 0.5), ratio
+    assert np.all(np.delete(ratio[:9], weak) < 0.65), ratio
     assert _nees(res.calibration, truth) < NEES_999
 
 
@@ -408,16 +409,21 @@ def _broad_total_deg(q_ned, truth, movement):
 def test_broad_cuts_converge_and_beat_the_ekf(name, bound):
     """Issue #11: a smoother that does not converge on an ordinary hand-held log is a defect.  Every BROAD cut,
     started as `gyrocal refine --smoother` starts it: converged, attitude within ``bound`` deg of the optical
-    truth and no worse than the EKF's, and D (a factory-calibrated gyro) within 2 % of I."""
+    truth and no worse than the EKF's, and D (a factory-calibrated gyro) within 2 % of I and within its
+    covariance of I (3 sigma, plus the factory's 0.5 %: the truth is not exactly I).  The covariance carries the
+    accelerometer's errors: on the fast-translation cut D_xz moves 1.5 % and its sigma says 1.8 % (0.34 %
+    without them)."""
     from estimator import GyroCalEKF
 
     log, start, noise, truth, movement = _broad(name)
     ekf = GyroCalEKF(start, noise, rate=log.rate)
     out = ekf.run(log)
-    res = smooth_after_ekf(log, start, noise, out["quat"], ekf.calibration, mag_field_ned=ekf.mag_ref)
+    res = smooth_after_ekf(log, start, noise, out["quat"], ekf.calibration, mag_field_ned=ekf.mag_ref,
+                           acc_bias=ekf.acc_bias, acc_bias_std=float(np.sqrt(np.mean(out["acc_bias_std"][-1] ** 2))))
     assert isinstance(res, SmootherResult)
     total, incl = _broad_total_deg(res.quat, truth, movement)
     total_ekf, _ = _broad_total_deg(out["quat"], truth, movement)
     assert total < bound and total < total_ekf + 0.1, (total, total_ekf)
     assert np.abs(res.calibration.matrix - np.eye(3)).max() < 0.02
-    assert np.all(res.calibration.std <= 1.0001 * start.std)
+    err = np.abs(res.calibration.matrix - np.eye(3)).ravel()
+    assert np.all(err <= 3 * res.calibration.std[:9] + 0.005), (err, res.calibration.std[:9])
