@@ -716,8 +716,8 @@ def smooth_after_ekf(log, start, noise, ekf_quat, ekf_calibration, mag_field_ned
     ``mag_mode`` overrides it (``"heading"``, ``"field"``, ``"off"``; default heading); ``mag_field_ned`` the
     reference field (heading mode: its heading is north, its norm and dip gate the samples).  ``acc_bias``
     (3,) m/s^2, body frame: the EKF's estimate of the accelerometer's bias, removed from the accelerometer
-    before smoothing (the smoother has no state for it); ``acc_bias_std`` its 1-sigma (scalar, m/s^2), which
-    replaces ``noise.acc_offset_std`` as the bias's consider uncertainty.
+    before smoothing (the smoother has no state for it); ``acc_bias_std`` its 1-sigma (m/s^2, per axis or one
+    number; their RMS replaces ``noise.acc_offset_std`` as the bias's consider uncertainty).
 
     A non-converged solve becomes :class:`~initcal.errors.UnobservableError` (exit status 3, nothing written).
     """
@@ -726,7 +726,7 @@ def smooth_after_ekf(log, start, noise, ekf_quat, ekf_calibration, mag_field_ned
     if acc_bias is not None:
         log = dataclasses.replace(log, acc=np.asarray(log.acc, dtype=float) - np.asarray(acc_bias, dtype=float))
         if acc_bias_std is not None:
-            noise = dataclasses.replace(noise, acc_offset_std=float(acc_bias_std))
+            noise = dataclasses.replace(noise, acc_offset_std=float(np.sqrt(np.mean(np.square(acc_bias_std)))))
     try:
         res = smooth(log, start, noise, attitude_init=ekf_quat, linearize_about=ekf_calibration,
                      mag_field_ned=mag_field_ned, knot_interval=knot_interval, mag_mode=mag_mode, options=options)

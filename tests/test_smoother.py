@@ -419,7 +419,7 @@ def test_broad_cuts_converge_and_beat_the_ekf(name, bound):
     ekf = GyroCalEKF(start, noise, rate=log.rate)
     out = ekf.run(log)
     res = smooth_after_ekf(log, start, noise, out["quat"], ekf.calibration, mag_field_ned=ekf.mag_ref,
-                           acc_bias=ekf.acc_bias, acc_bias_std=float(np.sqrt(np.mean(out["acc_bias_std"][-1] ** 2))))
+                           acc_bias=ekf.acc_bias, acc_bias_std=out["acc_bias_std"][-1])
     assert isinstance(res, SmootherResult)
     total, incl = _broad_total_deg(res.quat, truth, movement)
     total_ekf, _ = _broad_total_deg(out["quat"], truth, movement)
