@@ -110,7 +110,7 @@ def draw_calibration(rng, start, covariance):
 
 
 def flight_trial(seed, duration=180.0, motion="handheld", noise=None, prior=None, truth=None, rate=100.0,
-                 mag=True, options=None, **motion_options):
+                 mag=True, options=None, sensors=None, **motion_options):
     """Simulate one flight (everything drawn from ``default_rng(seed)``) and run the filter over it.
 
     ``motion``: "handheld" (:class:`sim.motion.HandheldConfig`), "drone" (:class:`sim.motion.DroneConfig`), or a
@@ -121,7 +121,8 @@ def flight_trial(seed, duration=180.0, motion="handheld", noise=None, prior=None
     The sensors are simulated with the noise densities of ``noise`` (default :class:`estimator.NoiseConfig`,
     the filter's), magnetometer noise 0.5 uT, field :data:`sim.FIELD_NED`; the filter gets ``noise``,
     ``mag_ref`` = the simulator's field (``mag=False``: no magnetometer, ``mag_mode`` "off") and ``options``
-    (dict of :class:`estimator.EKFOptions` fields).
+    (dict of :class:`estimator.EKFOptions` fields).  ``sensors``: more sensor errors for
+    :func:`sim.flight.simulate_flight` (``acc_bias``, ``acc_scale``, ``mag_wander``).
     """
     noise = noise or NoiseConfig()
     rng = np.random.default_rng(seed)
@@ -133,7 +134,7 @@ def flight_trial(seed, duration=180.0, motion="handheld", noise=None, prior=None
     else:
         cfg = FlightConfig(duration=duration, rate=rate, kind=motion, **motion_options)
     log = simulate_flight(cfg, truth=truth, rng=rng, gyro_noise=noise.gyro_noise, bias_rw=noise.bias_rw,
-                          acc_noise=noise.acc_noise, mag_noise=0.5, with_mag=mag)
+                          acc_noise=noise.acc_noise, mag_noise=0.5, with_mag=mag, **(sensors or {}))
     kw = dict(options or {})
     if mag:
         kw.setdefault("mag_ref", MAG_REF)

@@ -48,7 +48,7 @@ def _mean_nees(trials):
 def test_hand_held_nees_is_not_overconfident(handheld):
     """The mean NEES of the final (D, b) over the hand-held flights lies below the upper end of the 99 % band
     (the filter does not claim more than it knows) and above DIM / 2 (its covariance is not grossly
-    pessimistic either).  Measured 7.79 over 20 flights (D part 5.0 of 9, b part 2.8 of 3)."""
+    pessimistic either).  Measured 7.0 over 20 flights with an error-free accelerometer."""
     lo, hi = nees_band(len(handheld), DIM, 0.99)
     mean = _mean_nees(handheld)
     assert DIM / 2 < mean < hi, (mean, DIM / 2, hi)
@@ -57,13 +57,32 @@ def test_hand_held_nees_is_not_overconfident(handheld):
     assert np.abs(z).max() < 3.5, np.abs(z).max()
 
 
-@pytest.mark.xfail(strict=True, reason="mean NEES 7.79 over 20 hand-held 3-min flights (D part 5.0 of 9, b part "
-                                       "2.8 of 3): below the 95 % band [9.95, 14.24]; the D covariance is ~1.8x "
-                                       "too large (pessimistic)")
+@pytest.mark.xfail(strict=True, reason="mean NEES 7.0 over 20 hand-held 3-min flights with an error-free "
+                                       "accelerometer: below the 95 % band [9.95, 14.24]: the model carries the "
+                                       "accelerometer's errors (bias 0.05 m/s^2, scale 0.3 %), which these flights "
+                                       "do not have (pessimistic)")
 def test_hand_held_nees_inside_the_95_band(handheld):
     """Issue #11's target: the mean NEES inside its two-sided 95 % band."""
     lo, hi = nees_band(len(handheld), DIM, 0.95)
     assert lo < _mean_nees(handheld) < hi
+
+
+@pytest.fixture(scope="module")
+def handheld_real_sensors():
+    """The hand-held flights with the accelerometer errors the model assumes (bias N(0, 0.05^2) m/s^2 per axis,
+    scale and misalignment N(0, 0.003^2) per entry: NoiseConfig's acc_offset_std and acc_matrix_std) and the
+    BROAD tuning trials' median hand-held motion (0.3 m/s, 1.1 m/s^2 RMS over 0.35 s)."""
+    n = NoiseConfig()
+    sensors = dict(acc_bias=n.acc_offset_std, acc_scale=n.acc_matrix_std)
+    return [flight_trial(1000 + s, duration=180.0, motion="handheld", sensors=sensors, acc_rms=1.1, vel_tau=0.35)
+            for s in range(N_FLIGHTS)]
+
+
+def test_hand_held_nees_inside_the_95_band_with_the_sensor_errors_the_model_assumes(handheld_real_sensors):
+    """When the simulated accelerometer has the errors the model carries, the mean NEES of (D, b) lies inside
+    its two-sided 95 % band (measured 10.3 over 20 flights, band [9.95, 14.24])."""
+    lo, hi = nees_band(len(handheld_real_sensors), DIM, 0.95)
+    assert lo < _mean_nees(handheld_real_sensors) < hi, (_mean_nees(handheld_real_sensors), lo, hi)
 
 
 def test_no_hand_held_run_ends_with_D_further_from_the_truth(handheld):
