@@ -110,7 +110,7 @@ def test_D_error_falls_on_a_10_min_hand_held_flight():
 
 def test_drone_nees_is_not_overconfident(drone):
     """The multicopter flights (vehicle profile): mean NEES below the upper end of the 99 % band and above DIM / 2
-    (measured 9.66: D part 6.95 of 9, b part 2.77 of 3; just below the 95 % band [9.95, 14.24])."""
+    (measured 9.52, just below the 95 % band [9.95, 14.24])."""
     lo, hi = nees_band(len(drone), DIM, 0.99)
     mean = _mean_nees(drone)
     assert DIM / 2 < mean < hi, (mean, DIM / 2, hi)
