@@ -116,9 +116,9 @@ def test_drone_nees_is_not_overconfident(drone):
     assert DIM / 2 < mean < hi, (mean, DIM / 2, hi)
 
 
-@pytest.mark.xfail(strict=True, reason="6 of 20 multicopter flights (vehicle profile, 3 min, factory prior) end with D "
-                                       "further from the truth than their start (ratio start/end min 0.85, median "
-                                       "1.03, max 1.29): with thrust the only specific force and the field used for "
+@pytest.mark.xfail(strict=True, reason="5 of 20 multicopter flights (vehicle profile, 3 min, factory prior) end with D "
+                                       "further from the truth than their start (ratio start/end min 0.86, median "
+                                       "1.03, max 1.25): with thrust the only specific force and the field used for "
                                        "heading only, only D's third column is observable, from the yaw turns")
 def test_no_drone_run_ends_with_D_further_from_the_truth(drone):
     assert _ratios(drone).min() > 1.0
