@@ -144,10 +144,9 @@ SCENARIOS = {"clean": lambda f: f, "spikes": _spikes, "gyro_spikes": _gyro_spike
              "heading_jump": _heading_jump, "shaking": _shaking, "taps": _taps}
 
 #: bounds the filter meets (deg; dD: max |D - D_true| at the end); measured before/during/after/incl_after/dD:
-#: clean .38/.35/.60/.50/.0012, spikes .38/1.32/1.00/.63/.0045, gyro_spikes .38/26.0/27.7/10.2/.050,
-#: stuck_axis .38/180/64.9/61.5/.158, dropped .38/18.3/11.8/6.5/.039, the three magnetic .38/.40/.62/.50/.0012,
-#: heading_jump .38/59.8/.68/.56/.0016, shaking .38/1.96/1.02/.76/.010, taps .38/-/3.07/2.31/.0147 (a
-#: one-sided shock train reads as 1.6 m/s^2 of accelerometer bias along z, which the bias state takes up in part)
+#: clean .42/.40/.59/.57/.0011, spikes .42/1.47/1.47/.80/.0035, gyro_spikes .42/25.2/24.9/8.9/.040,
+#: stuck_axis .42/180/65.2/61.8/.126, dropped .42/18.3/10.7/4.9/.030, the three magnetic .42/.45/.59/.57/.0011,
+#: heading_jump .42/59.8/.76/.61/.0015, shaking .42/1.78/.86/.85/.0073, taps .42/1.87/1.93/1.66/.0074
 _MAGNETIC = dict(before=1.0, during=1.0, after=1.0, incl_after=0.8, dD=0.005)
 GUARDS = {
     "clean": dict(before=1.0, during=1.0, after=1.0, incl_after=0.8, dD=0.005),
@@ -158,18 +157,18 @@ GUARDS = {
     "magnet": _MAGNETIC, "weak_magnet": _MAGNETIC, "steel": _MAGNETIC,
     "heading_jump": dict(before=1.0, during=62.0, after=1.2, incl_after=0.8, dD=0.005),
     "shaking": dict(before=1.0, during=3.0, after=2.0, incl_after=1.2, dD=0.016),
-    "taps": dict(before=1.0, during=3.0, after=3.5, incl_after=2.6, dD=0.02),
+    "taps": dict(before=1.0, during=3.0, after=2.5, incl_after=2.2, dD=0.01),
 }
 #: the target: 15 s after the fault as good as the clean run (its max error after, + 0.3 deg), and D within
 #: 3 sigma (of its start) of the truth; where the model does not meet it yet, what it gives (clean: 0.60 deg)
 TARGET_MARGIN = 0.3
 TARGET_D_SIGMA = 3.0
 NOT_MET = {
-    "spikes": "15 s after: 1.00 deg against 0.90 (the 200 uT spikes enter the intervals' mean field)",
-    "gyro_spikes": "15 s after: 27.7 deg (inclination 10.2); D ends 5.0 % off (16 sigma of its start)",
-    "stuck_axis": "15 s after: 65 deg (inclination 62): the tilt does not come back within 50 s; D 16 % off",
-    "dropped": "15 s after: 11.8 deg (inclination 6.5); D 3.9 % off (12 sigma)",
-    "taps": "15 s after: 1.48 deg against 0.90 (inclination 1.46)",
+    "spikes": "15 s after: 1.47 deg against 0.89 (the 200 uT spikes enter the intervals' mean field)",
+    "gyro_spikes": "15 s after: 24.9 deg (inclination 8.9); D ends 4.0 % off (12.6 sigma of its start)",
+    "stuck_axis": "15 s after: 65 deg (inclination 62): the tilt does not come back within 50 s; D 12.6 % off",
+    "dropped": "15 s after: 10.7 deg (inclination 4.9); D 3.0 % off (9.5 sigma)",
+    "taps": "15 s after: 1.93 deg against 0.89 (inclination 1.66)",
 }
 
 
