@@ -252,15 +252,16 @@ def test_step_with_the_gyro_alone(flight):
 
 def test_log_without_magnetometer(flight):
     """A log with no magnetometer at all: every interval uses the accelerometer; the inclination stays within
-    2 deg (measured 1.53: the accelerometer's bias, unknown to 0.05 m/s^2, is a state; 1.0 without it); the
-    heading, with nothing to refer it to, is free."""
+    1.7 deg (measured 1.45; 1.0 before the accelerometer's bias and scale errors were part of the model: with
+    the heading free, a bias cannot be told from a tilt until the sensor turns); the heading, with nothing to
+    refer it to, is free."""
     log = ImuLog(flight.t, flight.gyro, flight.acc, None, truth=flight.truth)
     ekf = GyroCalEKF(None, rate=RATE)
     res = ekf.run(log)
     assert ekf.n_updates["mag"] == 0 and ekf.mag_ref is None
     assert res["acc_used"][res["update"]].all()
     incl = attitude_errors(res["quat"], log.truth["quat"])[1]
-    assert incl[log.t > 1].max() < 2.0
+    assert incl[log.t > 1].max() < 1.7
 
 
 # ---------------------------------------------------------------------------------------------------- hand-driven
