@@ -19,10 +19,14 @@
 # The batch calibration needs a calibration session. In flight, `estimator.GyroCalEKF` keeps refining it:
 # an error-state EKF whose nominal state is the attitude $q$ (body→NED), the world-frame velocity $v$, a clone
 # $v_c$ of $v$ at the start of the current update interval, $D$, $b$ and the accelerometer's bias $b_a$ (m/s²,
-# body frame); the error state (24) is
+# body frame); the error state (33) is
 #
 # $$\delta = [\,\varepsilon\ (3),\ \delta v\ (3),\ \delta v_c\ (3),\ \delta d = \mathrm{vec}(D_{true} - D)\ (9),\
-#   \delta b = b_{true} - b\ (3),\ \delta b_a\ (3)\,], \qquad R(q_{true}) = \mathrm{Exp}(\varepsilon)\,R(q).$$
+#   \delta b = b_{true} - b\ (3),\ \delta b_a\ (3),\ e = \mathrm{vec}(E)\ (9)\,], \qquad
+#   R(q_{true}) = \mathrm{Exp}(\varepsilon)\,R(q),$$
+#
+# with $E$ the accelerometer's scale and misalignment error (it reads $(I + E) f + b_a$), a *consider* state:
+# never updated, its uncertainty carried, because gravity is the reference $D$ is learnt against.
 #
 # **Prediction** with each raw gyro sample $u_k$: $\omega_k = M(u_k - b)$, $M = D^{-1}$,
 # $q_k = q_{k-1}\otimes\exp(\omega_k\,dt)$. Since $d\omega = -M\,dD\,\omega - M\,db - M\,n$, with
