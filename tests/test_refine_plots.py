@@ -1,4 +1,6 @@
-"""`gyrocal refine --plots` on a real PX4 log: the log's PX4 calibration next to ours, and the figures."""
+"""`gyrocal refine --plots` on a real PX4 log: the log's PX4 calibration next to ours, the figures, and the vehicle
+profile that `--profile auto` picks for a flight controller's log."""
+import json
 from pathlib import Path
 
 from gyrocal.cli import main
@@ -19,6 +21,9 @@ def test_refine_px4_log_reports_px4_calibration_and_plots_attitude(tmp_path, cap
     text = capsys.readouterr().out
     assert "PX4 calibration in the log (CAL_GYRO0_*" in text
     assert "ours" in text and "misalignment dropped" in text
+    # a flight controller's log gets the vehicle profile by default (--profile auto), and says so
+    assert "profile: vehicle (a PX4 ULog" in text
+    assert json.loads(out.read_text())["gyro"]["diagnostics"]["profile"] == "vehicle"
     for name in ("attitude.png", "ekf_history.png", "overview.png"):
         assert _is_png(plots / name), name
     assert out.exists()

@@ -6,8 +6,9 @@ bias b refined online.  CAL2.json has the schema of ``gyrocal calibrate`` (metho
 covariance = the final 12x12 block of the estimator that wrote it); ATT.csv has the header ``t,qw,qx,qy,qz``
 (body->NED, scalar first, t in s).
 
-Defaults are the estimator's own (:class:`estimator.NoiseConfig`, the "handheld" profile; ``--profile`` picks
-another), the same for every user and every bench script.  Without ``--init`` the start is D = I (or
+Defaults are the estimator's own (:class:`estimator.NoiseConfig`, the "handheld" profile, or "vehicle" for a
+PX4 ULog, a flight controller's log; ``--profile`` picks another), the same for every user and every bench
+script.  Without ``--init`` the start is D = I (or
 ``--nominal-scale`` times I for a counts log) with the MEMS factory prior of
 :func:`estimator.factory_prior`, and the bias is the mean gyro over the rest the log starts with, if it has
 one.  The gyro, accelerometer and magnetometer noise are measured on that rest too
@@ -37,9 +38,10 @@ def add_arguments(p):
                    help="accelerometer calibration applied before filtering: the \"accelerometer\" section of the "
                         "--init file when it has one (init, default: D was calibrated against that accelerometer), "
                         "none, or another CAL.json's section")
-    p.add_argument("--profile", default="handheld", choices=["handheld", "vehicle", "bench"],
-                   help="motion model: handheld (default: velocity within ~0.5 m/s), vehicle (a few m/s held "
-                        "for seconds) or bench (a calibration session on a table); see estimator.NoiseConfig")
+    p.add_argument("--profile", default="auto", choices=["auto", "handheld", "vehicle", "bench"],
+                   help="motion model: handheld (velocity within ~0.5 m/s), vehicle (several m/s held for "
+                        "seconds) or bench (a calibration session on a table); auto (default): vehicle for a PX4 "
+                        "ULog (a flight controller's log), handheld otherwise; see estimator.NoiseConfig")
     p.add_argument("--nominal-scale", type=float, default=None, metavar="COUNTS_PER_RAD_S",
                    help="for a gyro in counts without --init: its datasheet output per rad/s (the start is "
                         "this times I, with the datasheet prior of estimator.config.NOMINAL_SCALE_STD)")
@@ -145,7 +147,12 @@ def run(args):
         raise UnobservableError(f"{args.log}: no accelerometer data: nothing constrains the attitude or the "
                                 f"calibration", parameters=[], reasons=["no accelerometer data"])
     unit = log.units.get("gyro", "rad/s")
-    noise, rest = noise_from_rest(log, base=PROFILES[args.profile]())
+    profile = args.profile
+    if profile == "auto":
+        profile = "vehicle" if log.meta.get("format") == "ulog" else "handheld"
+        if log.meta.get("format") == "ulog" and not args.quiet:
+            print("profile: vehicle (a PX4 ULog; --profile handheld if it was carried by hand)")
+    noise, rest = noise_from_rest(log, base=PROFILES[profile]())
     changes = {k: getattr(args, k) for k in ("gyro_noise", "bias_rw", "matrix_rw", "acc_noise", "mag_noise",
                                              "vel_std", "vel_tau") if getattr(args, k) is not None}
     noise = dataclasses.replace(noise, **changes)
@@ -188,7 +195,7 @@ def run(args):
     counts = ekf.n_updates
     cal.diagnostics.update({
         "std_ratio_to_start": shrink.tolist(),
-        "profile": args.profile,
+        "profile": profile,
         "noise": {k: v for k, v in dataclasses.asdict(noise).items() if isinstance(v, (int, float))},
         "rest_at_start_s": rest.get("rest_s", 0.0),
         "acc_updates_downweighted": counts["acc_downweighted"],
@@ -224,8 +231,8 @@ def run(args):
         cal.diagnostics["model_misfit"] = True
     if far and not args.quiet:
         print(f"gyrocal: warning: {args.log}: {', '.join(n for n, _ in far)} moved more than 5 sigma of the start "
-              f"({worst[0]}: {worst[1]:.0f} sigma): the motion model ({args.profile}) may not fit this log"
-              + ("; for a flown or driven log use --profile vehicle" if args.profile != "vehicle" else ""),
+              f"({worst[0]}: {worst[1]:.0f} sigma): the motion model ({profile}) may not fit this log"
+              + ("; for a flown or driven log use --profile vehicle" if profile != "vehicle" else ""),
               file=__import__("sys").stderr)
     att_text = None
     if args.attitude_out:
