@@ -65,7 +65,8 @@ Per update interval of length ``T`` (:func:`close_interval`):
   (a Schmidt consider update; the Joseph form keeps ``P`` the covariance of that estimator), so the field never
   tilts the attitude.  Mode field: ``y = m_w - m_ref``, ``H_eps = [m_ref]x``.
   A field is *disturbed* when its norm or dip leaves the reference's by ``mag_norm_th`` (relative) or
-  ``mag_dip_th``; it is then not used, for at most ``mag_max_rejection_time`` s of rejection, after which it is
+  ``mag_dip_th`` (the interval's mean, or more than ``mag_bad_share`` of its samples each; an interval that
+  passes is used with the mean of its passing samples, so a lone spike does not enter it); it is then not used, for at most ``mag_max_rejection_time`` s of rejection, after which it is
   used with its noise multiplied by ``mag_rejection_factor`` and without changing D or b.  A new field is
   accepted as the reference after it has been steady (norm and dip) for ``mag_new_time`` s of rotation faster
   than ``mag_new_min_gyr``; the first reference, or a return to it, is recognised at once.
@@ -99,7 +100,7 @@ _FIELDS = [
     # the open update interval
     ("S", 36), ("S_dt", 36), ("Q_att", 9), ("T", 1), ("n", 1),
     ("dv", 3), ("acc_C", 9), ("acc_G", 27), ("acc_dt2", 1), ("acc_T", 1), ("acc_n", 1), ("acc_since", 1),
-    ("mag_sum", 3), ("mag_n", 1), ("mag_bad", 1), ("gyro_sum", 3), ("rate_sum", 1), ("rest_all", 1),
+    ("mag_sum", 3), ("mag_n", 1), ("mag_bad", 1), ("mag_good", 3), ("gyro_sum", 3), ("rate_sum", 1), ("rest_all", 1),
     # rest detector (low-passed rate rad/s and specific force m/s^2, time steady s)
     ("motion_scale", 1), ("rest_lp_w", 3), ("rest_lp_a", 3), ("rest_time", 1), ("rest_seeded", 1),
     # magnetic reference (NED vectors, magnetometer unit) and disturbance bookkeeping (s)
@@ -385,6 +386,10 @@ def accumulate(s, p, acc, has_acc, mag, has_mag, dt):
             if (ref[0] != 0.0 or ref[1] != 0.0 or ref[2] != 0.0) and not same_field(
                     math.sqrt(mh * mh + mw2 * mw2), math.atan2(mw2, mh), ref, p[P_mag_norm_th], p[P_mag_dip_th]):
                 s[O_mag_bad] += 1.0
+            else:  # the samples that pass: the update's mean (a lone spike must not enter it)
+                s[O_mag_good] += mw0
+                s[O_mag_good + 1] += mw1
+                s[O_mag_good + 2] += mw2
             s[O_mag_sum] += mw0
             s[O_mag_sum + 1] += mw1
             s[O_mag_sum + 2] += mw2
@@ -641,6 +646,13 @@ def _mag_step(s, p, flags):
                 ref[i] = home[i]
             disturbed = False
     if not disturbed:
+        n_good = n - s[O_mag_bad]
+        if n_good > 0 and s[O_mag_bad] <= p[P_mag_bad_share] * n:
+            # the interval passed with a few samples off (spikes): its update uses the mean of the others
+            for i in range(3):
+                mw[i] = s[O_mag_good + i] / n_good
+            norm, dip, _ = field_norm_dip(mw)
+            n = n_good
         # a field with the reference's norm and dip whose heading fails the chi-square test is disturbed too
         disturbed = _mag_update(s, p, mw, n, False)
     if not disturbed:
@@ -809,6 +821,7 @@ def _open_interval(s):
     for i in range(3):
         s[O_dv + i] = 0.0
         s[O_mag_sum + i] = 0.0
+        s[O_mag_good + i] = 0.0
         s[O_gyro_sum + i] = 0.0
     for i in range(9):
         s[O_acc_C + i] = 0.0
