@@ -715,9 +715,11 @@ def smooth_after_ekf(log, start, noise, ekf_quat, ekf_calibration, mag_field_ned
     ``options``: the EKF's :class:`EKFOptions` (its rest detector, magnetometer gates and ``mag_mode``);
     ``mag_mode`` overrides it (``"heading"``, ``"field"``, ``"off"``; default heading); ``mag_field_ned`` the
     reference field (heading mode: its heading is north, its norm and dip gate the samples).  ``acc_bias``
-    (3,) m/s^2, body frame: the EKF's estimate of the accelerometer's bias, removed from the accelerometer
-    before smoothing (the smoother has no state for it); ``acc_bias_std`` its 1-sigma (m/s^2, per axis or one
-    number; their RMS replaces ``noise.acc_offset_std`` as the bias's consider uncertainty).
+    (3,) m/s^2, body frame: an estimate of the accelerometer's bias to remove from the accelerometer before
+    smoothing (the smoother has no state for it); ``acc_bias_std`` its 1-sigma (m/s^2, per axis or one number;
+    their RMS replaces ``noise.acc_offset_std`` as the bias's consider uncertainty).  ``refine --smoother`` does
+    not pass the EKF's: on BROAD's fast-translation trial that estimate is confounded with the motion and moved
+    the smoother's D_xz by 6 % (the consider covariance says how much D depends on the bias either way).
 
     A non-converged solve becomes :class:`~initcal.errors.UnobservableError` (exit status 3, nothing written).
     """

@@ -418,8 +418,7 @@ def test_broad_cuts_converge_and_beat_the_ekf(name, bound):
     log, start, noise, truth, movement = _broad(name)
     ekf = GyroCalEKF(start, noise, rate=log.rate)
     out = ekf.run(log)
-    res = smooth_after_ekf(log, start, noise, out["quat"], ekf.calibration, mag_field_ned=ekf.mag_ref,
-                           acc_bias=ekf.acc_bias, acc_bias_std=out["acc_bias_std"][-1])
+    res = smooth_after_ekf(log, start, noise, out["quat"], ekf.calibration, mag_field_ned=ekf.mag_ref)
     assert isinstance(res, SmootherResult)
     total, incl = _broad_total_deg(res.quat, truth, movement)
     total_ekf, _ = _broad_total_deg(out["quat"], truth, movement)
