@@ -714,21 +714,27 @@ def smooth_after_ekf(log, start, noise, ekf_quat, ekf_calibration, mag_field_ned
     linearised first about its final calibration, with the EKF's starting calibration ``start`` as the prior.
     ``options``: the EKF's :class:`EKFOptions` (its rest detector, magnetometer gates and ``mag_mode``);
     ``mag_mode`` overrides it (``"heading"``, ``"field"``, ``"off"``; default heading); ``mag_field_ned`` the
-    reference field (heading mode: its heading is north, its norm and dip gate the samples).  ``acc_bias``
-    (3,) m/s^2, body frame: an estimate of the accelerometer's bias to remove from the accelerometer before
-    smoothing (the smoother has no state for it); ``acc_bias_std`` its 1-sigma (m/s^2, per axis or one number;
-    their RMS replaces ``noise.acc_offset_std`` as the bias's consider uncertainty).  ``refine --smoother`` does
-    not pass the EKF's: on BROAD's fast-translation trial that estimate is confounded with the motion and moved
-    the smoother's D_xz by 6 % (the consider covariance says how much D depends on the bias either way).
+    reference field (heading mode: its heading is north, its norm and dip gate the samples).
+
+    ``acc_bias`` (3,) m/s^2, body frame, and ``acc_bias_std`` (3,): the EKF's estimate of the accelerometer's
+    bias and its 1-sigma (the smoother has no state for it).  Each axis is removed from the accelerometer in
+    proportion to the share of its prior variance (``noise.acc_offset_std``) the EKF explained,
+    ``w = 1 - (sigma / sigma_prior)^2``: an axis the log did not inform keeps the prior's zero (on BROAD's
+    fast-translation trial the EKF's x bias, 0.96 of its prior sigma, is confounded with the motion and, removed
+    whole, moved the smoother's D_xz by 6 %), one it did is removed (a multicopter's vertical bias).  The
+    consider uncertainty of the bias is then the EKF's sigma where removed, the prior's where not (RMS).
 
     A non-converged solve becomes :class:`~initcal.errors.UnobservableError` (exit status 3, nothing written).
     """
     if not use_mag and log.mag is not None:
         log = dataclasses.replace(log, mag=None)
     if acc_bias is not None:
-        log = dataclasses.replace(log, acc=np.asarray(log.acc, dtype=float) - np.asarray(acc_bias, dtype=float))
-        if acc_bias_std is not None:
-            noise = dataclasses.replace(noise, acc_offset_std=float(np.sqrt(np.mean(np.square(acc_bias_std)))))
+        prior = noise.acc_offset_std
+        std = np.broadcast_to(np.asarray(prior if acc_bias_std is None else acc_bias_std, dtype=float), (3,))
+        w = np.clip(1.0 - (std / prior) ** 2, 0.0, 1.0) if prior > 0 else np.zeros(3)
+        log = dataclasses.replace(log, acc=np.asarray(log.acc, dtype=float) - w * np.asarray(acc_bias, dtype=float))
+        left = np.sqrt(w * std**2 + (1.0 - w) * prior**2)
+        noise = dataclasses.replace(noise, acc_offset_std=float(np.sqrt(np.mean(left**2))))
     try:
         res = smooth(log, start, noise, attitude_init=ekf_quat, linearize_about=ekf_calibration,
                      mag_field_ned=mag_field_ned, knot_interval=knot_interval, mag_mode=mag_mode, options=options)
