@@ -723,6 +723,10 @@ def smooth_after_ekf(log, start, noise, ekf_quat, ekf_calibration, mag_field_ned
     fast-translation trial the EKF's x bias, 0.96 of its prior sigma, is confounded with the motion and, removed
     whole, moved the smoother's D_xz by 6 %), one it did is removed (a multicopter's vertical bias).  The
     consider uncertainty of the bias is then the EKF's sigma where removed, the prior's where not (RMS).
+    ``refine --smoother`` passes none: on the whole of BROAD 16 even this moved the smoother's D_xz by 4.5 %
+    (with no bias removed: 1.75 % at most over BROAD), while on simulated multicopter flights, whose vertical
+    bias only the EKF sees, 9 of 20 then ended further from the truth (3 with the bias removed whole, 10 with
+    none): the covariance says how much D depends on the bias in every case.
 
     A non-converged solve becomes :class:`~initcal.errors.UnobservableError` (exit status 3, nothing written).
     """

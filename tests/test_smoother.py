@@ -411,15 +411,14 @@ def test_broad_cuts_converge_and_beat_the_ekf(name, bound):
     started as `gyrocal refine --smoother` starts it: converged, attitude within ``bound`` deg of the optical
     truth and no worse than the EKF's, and D (a factory-calibrated gyro) within 2 % of I and within its
     covariance of I (3 sigma, plus the factory's 0.5 %: the truth is not exactly I).  The covariance carries the
-    accelerometer's errors: on the fast-translation cut D_xz moves 0.9 % with a sigma of 1.9 % (0.34 % without
-    them; with the EKF's bias estimate removed whole rather than where it informed, D_xz moved 1.5 %)."""
+    accelerometer's errors: on the fast-translation cut the sigma of D_xz is 2.0 % (0.34 % without them; had the
+    EKF's bias estimate been removed first, D_xz would have moved 1.5 %)."""
     from estimator import GyroCalEKF
 
     log, start, noise, truth, movement = _broad(name)
     ekf = GyroCalEKF(start, noise, rate=log.rate)
     out = ekf.run(log)
-    res = smooth_after_ekf(log, start, noise, out["quat"], ekf.calibration, mag_field_ned=ekf.mag_ref,
-                           acc_bias=ekf.acc_bias, acc_bias_std=out["acc_bias_std"][-1])
+    res = smooth_after_ekf(log, start, noise, out["quat"], ekf.calibration, mag_field_ned=ekf.mag_ref)
     assert isinstance(res, SmootherResult)
     total, incl = _broad_total_deg(res.quat, truth, movement)
     total_ekf, _ = _broad_total_deg(out["quat"], truth, movement)

@@ -45,14 +45,13 @@ def add_arguments(p):
 
 
 # ----------------------------------------------------------------------------------------------- smoother
-def _smooth(log, start, noise, quat, cal, field, acc_bias=None, acc_bias_std=None):
+def _smooth(log, start, noise, quat, cal, field):
     """The smoother over the flight: ("ok", calibration, quat, stats, CPU seconds) or ("error", message)."""
     try:
         from estimator.smoother import smooth_after_ekf
 
         t0 = time.process_time()
-        sm = smooth_after_ekf(log, start, noise, quat, cal, mag_field_ned=field, acc_bias=acc_bias,
-                              acc_bias_std=acc_bias_std)
+        sm = smooth_after_ekf(log, start, noise, quat, cal, mag_field_ned=field)
         stats = {k: sm.stats.get(k) for k in ("n_knots", "iterations", "outer", "status", "time")}
         return ("ok", sm.calibration, sm.quat, stats, time.process_time() - t0)
     except Exception as exc:  # noqa: BLE001 - reported in the table, whatever it is
@@ -236,7 +235,7 @@ def run(args):
 
     # ---------------------------------------------------------------- 3. the smoother, in a child process
     smoother = _Smoother(args.smoother_timeout, flog, start, noise, res["quat"], ekf_cal,
-                         np.asarray(sim.sensors.FIELD_NED, dtype=float), ekf.acc_bias, res["acc_bias_std"][-1])
+                         np.asarray(sim.sensors.FIELD_NED, dtype=float))
 
     # meanwhile: Fong, gyro-only integration, the files and figures that do not need the smoother
     for m in methods[2:]:

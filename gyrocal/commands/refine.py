@@ -209,8 +209,7 @@ def run(args):
         from estimator.smoother import smooth_after_ekf
 
         sm = smooth_after_ekf(log, start, noise, res["quat"], cal, mag_field_ned=ekf.mag_ref,
-                              use_mag=mag is not None, knot_interval=args.knot_interval, options=ekf.options,
-                              acc_bias=ekf.acc_bias, acc_bias_std=res["acc_bias_std"][-1])
+                              use_mag=mag is not None, knot_interval=args.knot_interval, options=ekf.options)
         ekf_cal, cal, res = cal, sm.calibration, {**res, "quat": sm.quat}
         cal.diagnostics = {**ekf_cal.diagnostics, **cal.diagnostics,
                            "std_ratio_to_start": (cal.std / start_std).tolist()}
