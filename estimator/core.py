@@ -66,10 +66,11 @@ Per update interval of length ``T`` (:func:`close_interval`):
   tilts the attitude.  Mode field: ``y = m_w - m_ref``, ``H_eps = [m_ref]x``.
   A field is *disturbed* when its norm or dip leaves the reference's by ``mag_norm_th`` (relative) or
   ``mag_dip_th`` (the interval's mean, or more than ``mag_bad_share`` of its samples each; an interval that
-  passes is used with the mean of its passing samples, so a lone spike does not enter it); it is then not used, for at most ``mag_max_rejection_time`` s of rejection, after which it is
-  used with its noise multiplied by ``mag_rejection_factor`` and without changing D or b.  A new field is
-  accepted as the reference after it has been steady (norm and dip) for ``mag_new_time`` s of rotation faster
-  than ``mag_new_min_gyr``; the first reference, or a return to it, is recognised at once.
+  passes is used with the mean of its passing samples, so a lone spike does not enter it); it is then not
+  used, for at most ``mag_max_rejection_time`` s of rejection, after which it is used with its noise multiplied
+  by ``mag_rejection_factor`` and without changing D or b.  A new field is accepted as the reference after it
+  has been steady (norm and dip) for ``mag_new_time`` s of rotation faster than ``mag_new_min_gyr``; the first
+  reference, or a return to it, is recognised at once.
 
 After each update (``dx = K y``): ``q <- exp(dx_eps) ⊗ q``, ``v, v_c, D, b += dx``, ``P <- G P G^T`` with
 ``G = I + 0.5 [dx_eps]x`` on the attitude block.  Joseph form throughout.

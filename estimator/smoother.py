@@ -658,15 +658,14 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
     C = cov_w[np.ix_(sel, sel)]
     C = 0.5 * (C + C.T)
     reported = C[6:, 6:].copy()
-    if consider_std is not None and lz.acc_err is not None and "acc" in Jg:
+    if consider_std is not None and "acc" in Jg:
         # the accelerometer's scale/misalignment error and bias are not estimated but uncertain (Schmidt, as the
         # EKF's consider state): the estimate moves by -H^-1 J^T dr/dc per unit of them, and the reported
         # covariance gains that times their variance (not the information handed to the next window, which
-        # would count the same error once per window)
-        Dr = lz.acc_err.reshape(-1, 12)
-        if Dr.shape[0] == Jg["acc"].shape[0]:
-            Uc = solve(np.asarray(Jg["acc"].T @ Dr)[order])[len(nuis):][sel[6:]]
-            reported += (Uc * np.asarray(consider_std, dtype=float) ** 2) @ Uc.T
+        # would count the same error once per window).  The rows of acc_err are those of Jg["acc"]: one block
+        # of 3 per knot interval
+        Uc = solve(np.asarray(Jg["acc"].T @ lz.acc_err.reshape(-1, 12))[order])[len(nuis):][sel[6:]]
+        reported += (Uc * np.asarray(consider_std, dtype=float) ** 2) @ Uc.T
     total = sum(c for c, _ in chi.values())
     dof_all = sum(m for _, m in chi.values()) + np.linalg.matrix_rank(Hp_local) - len(order)
     stats = {"chi2": groups, "chi2_dof": total / max(dof_all, 1),
@@ -709,36 +708,17 @@ def ekf_initial(log, prior, cfg, mag_field_ned=None, mag_mode="heading", options
 
 
 def smooth_after_ekf(log, start, noise, ekf_quat, ekf_calibration, mag_field_ned=None, use_mag=True,
-                     knot_interval=0.1, mag_mode=None, options=None, acc_bias=None, acc_bias_std=None):
+                     knot_interval=0.1, mag_mode=None, options=None):
     """The ``gyrocal refine --smoother`` step: :func:`smooth` from the EKF's attitude ``ekf_quat`` (N, 4) and
     linearised first about its final calibration, with the EKF's starting calibration ``start`` as the prior.
     ``options``: the EKF's :class:`EKFOptions` (its rest detector, magnetometer gates and ``mag_mode``);
     ``mag_mode`` overrides it (``"heading"``, ``"field"``, ``"off"``; default heading); ``mag_field_ned`` the
     reference field (heading mode: its heading is north, its norm and dip gate the samples).
 
-    ``acc_bias`` (3,) m/s^2, body frame, and ``acc_bias_std`` (3,): the EKF's estimate of the accelerometer's
-    bias and its 1-sigma (the smoother has no state for it).  Each axis is removed from the accelerometer in
-    proportion to the share of its prior variance (``noise.acc_offset_std``) the EKF explained,
-    ``w = 1 - (sigma / sigma_prior)^2``: an axis the log did not inform keeps the prior's zero (on BROAD's
-    fast-translation trial the EKF's x bias, 0.96 of its prior sigma, is confounded with the motion and, removed
-    whole, moved the smoother's D_xz by 6 %), one it did is removed (a multicopter's vertical bias).  The
-    consider uncertainty of the bias is then the EKF's sigma where removed, the prior's where not (RMS).
-    ``refine --smoother`` passes none: on the whole of BROAD 16 even this moved the smoother's D_xz by 4.5 %
-    (with no bias removed: 1.75 % at most over BROAD), while on simulated multicopter flights, whose vertical
-    bias only the EKF sees, 9 of 20 then ended further from the truth (3 with the bias removed whole, 10 with
-    none): the covariance says how much D depends on the bias in every case.
-
     A non-converged solve becomes :class:`~initcal.errors.UnobservableError` (exit status 3, nothing written).
     """
     if not use_mag and log.mag is not None:
         log = dataclasses.replace(log, mag=None)
-    if acc_bias is not None:
-        prior = noise.acc_offset_std
-        std = np.broadcast_to(np.asarray(prior if acc_bias_std is None else acc_bias_std, dtype=float), (3,))
-        w = np.clip(1.0 - (std / prior) ** 2, 0.0, 1.0) if prior > 0 else np.zeros(3)
-        log = dataclasses.replace(log, acc=np.asarray(log.acc, dtype=float) - w * np.asarray(acc_bias, dtype=float))
-        left = np.sqrt(w * std**2 + (1.0 - w) * prior**2)
-        noise = dataclasses.replace(noise, acc_offset_std=float(np.sqrt(np.mean(left**2))))
     try:
         res = smooth(log, start, noise, attitude_init=ekf_quat, linearize_about=ekf_calibration,
                      mag_field_ned=mag_field_ned, knot_interval=knot_interval, mag_mode=mag_mode, options=options)

@@ -1,14 +1,13 @@
 """``gyrocal calibrate LOG --out CAL.json [--method cross-product|fong|vector-aided]``."""
 from __future__ import annotations
 
-import json
 import os
 import sys
 
 from initcal.errors import InputError, UnobservableError
 
 from ..atomic import write_text
-from .common import add_log_options, read_log
+from .common import add_log_options, read_accelerometer_section, read_log
 
 # cli.build_parser imports this module for ``gyrocal --help`` (start-up time): numpy, scipy, matplotlib and the
 # modules that import them are imported inside the functions, not here.
@@ -140,14 +139,7 @@ def accelerometer_calibration(log, choice):
     if choice == "none":
         return None, "accelerometer: used as read (--acc-cal none)"
     if choice != "auto":
-        try:
-            with open(choice, encoding="utf-8") as fh:
-                section = json.load(fh)["accelerometer"]
-            return accelcal.AccelCalibration.from_dict(section), f"accelerometer: calibration from {choice}"
-        except OSError as exc:
-            raise InputError(f"--acc-cal {choice}: cannot read: {exc.strerror or exc}") from None
-        except (ValueError, KeyError, TypeError) as exc:
-            raise InputError(f'--acc-cal {choice}: no usable "accelerometer" section ({exc})') from None
+        return read_accelerometer_section(choice), f"accelerometer: calibration from {choice}"
     try:
         acc = accelcal.calibrate(log)
     except InputError:

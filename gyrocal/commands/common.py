@@ -64,3 +64,28 @@ def print_warnings(log, stream=None):
     """Print the reader's plausibility warnings (``log.meta["warnings"]``) as ``gyrocal: warning: ...`` lines."""
     for w in log.meta.get("warnings", []):
         print(f"gyrocal: warning: {w}", file=stream or sys.stderr)
+
+
+def read_accelerometer_section(path, required=True):
+    """The ``"accelerometer"`` section of a CAL.json (:class:`initcal.accelcal.AccelCalibration`, the model
+    ``a = T diag(K) (raw - B)`` in m/s^2), for ``--acc-cal FILE``; ``None`` when the file has no such section
+    and ``required`` is False.  Errors name the option and the file."""
+    import json
+
+    from initcal import accelcal
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            doc = json.load(fh)
+    except OSError as exc:
+        raise InputError(f"--acc-cal {path}: cannot read: {exc.strerror or exc}") from None
+    except ValueError as exc:
+        raise InputError(f"--acc-cal {path}: not JSON: {exc}") from None
+    if not isinstance(doc, dict) or "accelerometer" not in doc:
+        if not required:
+            return None
+        raise InputError(f'--acc-cal {path}: no "accelerometer" section')
+    try:
+        return accelcal.AccelCalibration.from_dict(doc["accelerometer"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(f'--acc-cal {path}: no usable "accelerometer" section ({exc})') from None

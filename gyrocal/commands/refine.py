@@ -274,30 +274,14 @@ def _accelerometer_calibration(args):
     """(AccelCalibration or None, note) for ``--acc-cal init|none|FILE``: ``init`` takes the ``--init`` file's
     "accelerometer" section when there is one (the file ``gyrocal calibrate`` wrote: its D was fitted against
     that calibrated accelerometer, and the filter learns D against the accelerometer too)."""
-    import json
-
-    from initcal import accelcal
-    from initcal.errors import InputError
+    from .common import read_accelerometer_section
 
     choice = args.acc_cal
     if choice == "none" or (choice == "init" and not args.init):
         return None, ""
     path = args.init if choice == "init" else choice
-    try:
-        with open(path, encoding="utf-8") as fh:
-            doc = json.load(fh)
-    except OSError as exc:
-        raise InputError(f"--acc-cal {path}: cannot read: {exc.strerror or exc}") from None
-    except ValueError as exc:
-        raise InputError(f"--acc-cal {path}: not JSON: {exc}") from None
-    if "accelerometer" not in doc:
-        if choice == "init":
-            return None, ""
-        raise InputError(f'--acc-cal {path}: no "accelerometer" section')
-    try:
-        return accelcal.AccelCalibration.from_dict(doc["accelerometer"]), f"accelerometer: calibration from {path}"
-    except (ValueError, KeyError, TypeError) as exc:
-        raise InputError(f'--acc-cal {path}: no usable "accelerometer" section ({exc})') from None
+    acc = read_accelerometer_section(path, required=choice != "init")
+    return acc, (f"accelerometer: calibration from {path}" if acc is not None else "")
 
 
 def _print_timings(marks):
