@@ -12,6 +12,8 @@ answer, so ``gyrocal calibrate`` runs these before it segments the log and raise
 * :func:`check_gyro_unit`: a gyro said to be in rad/s whose rates exceed ~35 rad/s (2000 deg/s, the top
   range of MEMS gyros), or whose rates are ~57 times the rate at which the accelerometer's gravity
   direction turns, is almost surely in deg/s (and the other way round).
+* :func:`accelerometer_norm_error`: how far the accelerometer's |f| is from gravity (``gyrocal refine`` warns
+  when a log refined without an accelerometer calibration is further off than its model allows).
 
 Units: gyro as stored in the :class:`ImuLog` (rad/s after a reader's unit conversion, or raw counts);
 accelerometer m/s^2 (only its direction is used); time in s.
@@ -295,6 +297,25 @@ def check_gyro_unit(log: ImuLog, given="rad/s"):
             f"unit): the gyro columns are almost surely in {'rad/s' if given == 'deg/s' else 'a smaller unit'}, "
             f"not {given}" + ("; pass --gyro-unit rad/s" if given == "deg/s" else "")
         )
+
+
+def accelerometer_norm_error(log: ImuLog, gravity=9.80665, rest_s=0.0):
+    """The accelerometer's relative norm error ``|f| / g - 1`` and where it was measured, for a log refined
+    without an accelerometer calibration (the filter learns D against gravity as the accelerometer reads it).
+
+    At a rest of ``rest_s`` >= 1 s at the start the norm of the mean specific force (m/s^2) is gravity's to the
+    accelerometer's scale and bias; otherwise the median of |f| over the log (linear acceleration raises it by
+    about |a|^2 / (3 g), 0.4 % for 1 m/s^2 of hand-held motion).  Returns (error, "rest" | "median") or (nan,
+    "") without finite samples."""
+    acc = np.asarray(log.acc, dtype=float)
+    fin = np.all(np.isfinite(acc), axis=1)
+    if not fin.any():
+        return float("nan"), ""
+    if rest_s >= 1.0:
+        at_rest = fin & (log.t <= log.t[0] + rest_s)
+        if at_rest.sum() >= 10:
+            return float(np.linalg.norm(acc[at_rest].mean(axis=0)) / gravity - 1.0), "rest"
+    return float(np.median(np.linalg.norm(acc[fin], axis=1)) / gravity - 1.0), "median"
 
 
 def check_calibration_log(log: ImuLog, gyro_unit="rad/s"):

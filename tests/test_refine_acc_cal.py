@@ -63,3 +63,20 @@ def test_another_files_section_and_a_file_without_one(files, capsys):
                  "--out", str(tmp / "d.json")]) == 2
     assert f'--acc-cal {tmp / "GYRO_ONLY.json"}: no "accelerometer" section' in capsys.readouterr().err
     assert not (tmp / "d.json").exists()
+
+
+def test_an_uncalibrated_accelerometer_that_misreads_gravity_is_reported(files, capsys):
+    """Issue #11: a log refined without an accelerometer calibration learns D against gravity as the accelerometer
+    reads it; when |f| at the start's rest is more than 1 % off g (here 1.1 %: the fixture's scale errors and
+    bias) the command says so on stderr and in CAL2.json, and says nothing once the calibration is applied."""
+    tmp, log = files
+    assert main(["refine", str(tmp / "flight.csv"), "--init", str(tmp / "CAL.json"), "--acc-cal", "none",
+                 "--out", str(tmp / "d.json")]) == 0
+    err = capsys.readouterr().err
+    assert "the accelerometer reads |f| = 9.917 m/s^2 at the rest at the start, 1.1 % above g = 9.80665" in err
+    assert "it is not calibrated (no --acc-cal, no accelerometer section in --init)" in err
+    norm = json.loads((tmp / "d.json").read_text())["gyro"]["diagnostics"]["acc_norm_error"]
+    assert norm["measured"] == "rest" and norm["error"] == pytest.approx(0.0112, abs=5e-4)
+    assert main(["refine", str(tmp / "flight.csv"), "--init", str(tmp / "CAL.json"), "--out",
+                 str(tmp / "e.json")]) == 0
+    assert "the accelerometer reads" not in capsys.readouterr().err

@@ -156,6 +156,7 @@ def run(args):
     changes = {k: getattr(args, k) for k in ("gyro_noise", "bias_rw", "matrix_rw", "acc_noise", "mag_noise",
                                              "vel_std", "vel_tau") if getattr(args, k) is not None}
     noise = dataclasses.replace(noise, **changes)
+    acc_norm = _accelerometer_norm(args, log, acc_cal, rest, noise)
     if init is None:
         if unit == "counts" and args.nominal_scale is None:
             raise InputError(f"{args.log}: the gyro is in counts; give its datasheet scale with --nominal-scale "
@@ -202,6 +203,7 @@ def run(args):
         "mag_mode": ekf.options.mag_mode,
         "mag_ref_ned": None if ekf.mag_ref is None else ekf.mag_ref.tolist(),
         "start": start.method,
+        "acc_norm_error": acc_norm,
     })
     cal.unit = start.unit
     label = "EKF"
@@ -282,6 +284,30 @@ def _accelerometer_calibration(args):
     path = args.init if choice == "init" else choice
     acc = read_accelerometer_section(path, required=choice != "init")
     return acc, (f"accelerometer: calibration from {path}" if acc is not None else "")
+
+
+#: |f| / g - 1 beyond which an uncalibrated accelerometer is reported: at a rest (its scale and bias only), over
+#: the log's median (linear acceleration adds up to ~0.5 % for hand-held motion)
+_ACC_NORM_TOL = {"rest": 0.01, "median": 0.02}
+
+
+def _accelerometer_norm(args, log, acc_cal, rest, noise):
+    """The accelerometer's |f| / g - 1 (:func:`gyrocal.checks.accelerometer_norm_error`), with a warning on
+    stderr when no accelerometer calibration was applied and it is beyond :data:`_ACC_NORM_TOL`: D is learnt
+    against gravity as the accelerometer reads it, and the model allows only ``acc_matrix_std`` per entry."""
+    import sys
+
+    from ..checks import accelerometer_norm_error
+
+    err, where_ = accelerometer_norm_error(log, noise.gravity, rest.get("rest_s", 0.0))
+    if acc_cal is None and where_ and abs(err) > _ACC_NORM_TOL[where_] and not args.quiet:
+        at = "at the rest at the start" if where_ == "rest" else "over the log (median)"
+        print(f"gyrocal: warning: {args.log}: the accelerometer reads |f| = {(1 + err) * noise.gravity:.3f} m/s^2 "
+              f"{at}, {abs(err) * 100:.1f} % {'above' if err > 0 else 'below'} g = {noise.gravity:g}: it is not "
+              f"calibrated (no --acc-cal, no accelerometer section in --init), and D is learnt against it (the model "
+              f"allows {noise.acc_matrix_std * 100:g} % per entry); `gyrocal calibrate` on a calibration session "
+              f"fits one for --init or --acc-cal", file=sys.stderr)
+    return None if not where_ else {"error": err, "measured": where_}
 
 
 def _print_timings(marks):
