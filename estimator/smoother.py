@@ -9,7 +9,10 @@ An EKF only looks backwards; for a recorded log the whole-trajectory MAP estimat
   residual in the output unit, where its white noise ``NoiseConfig.gyro_noise`` (output unit/sqrt(Hz)) is;
 * world-frame velocity at the knots with the EKF's Ornstein-Uhlenbeck prior (``vel_std``, ``vel_tau``); the
   accelerometer measures the velocity increment between knots (noise ``acc_noise`` per sample and ``acc_bias``),
-  so linear acceleration is motion and only a tilt error that persists is corrected;
+  so linear acceleration is motion and only a tilt error that persists is corrected; its bias ``ba`` (body frame,
+  m/s^2, constant over the log) is estimated from the prior N(0, ``acc_offset_std``^2) per axis, as the EKF's
+  bias state is, or held at 0 with its uncertainty carried in the covariance (``NoiseConfig.smoother_acc_bias``:
+  estimated under the vehicle profile, considered under the hand-held one; the config says why);
 * the magnetometer, by default the heading of each knot window's world-frame mean field (``mag_noise`` per
   sample, ``mag_heading_noise`` density and the tilt's own error projected on the heading; only the rotation
   about the vertical enters, so a disturbed field never tilts the attitude; north is the given field's heading
@@ -44,7 +47,7 @@ correlated, not white) and leaves the covariance optimistic: the profiles' veloc
 wide.
 
 Long logs are cut into windows of at most ``max_window`` s (default 600 s), solved in order, each window's prior
-the previous window's marginal of (attitude and velocity at its last knot, D, b).  Attitude is returned for
+the previous window's marginal of (attitude and velocity at its last knot, D, b, ba).  Attitude is returned for
 every sample (the knots, with the gyro integrated between them and the knot-to-knot residual spread linearly).
 
 A solve that IPOPT does not finish or whose relinearisation does not settle raises
@@ -129,7 +132,8 @@ class SmootherResult:
     (D, b) in prior sigmas, of the attitude in rad), ``chi2`` per residual group (``chi2``, residuals ``m``,
     leverage ``p``, scale ``s``), ``chi2_dof`` (all groups), ``cov_scale``, ``outliers`` (motion terms
     down-weighted, magnetometer knots dropped and used), ``rest_intervals``, ``mag_mode``); bias_path: ``"t"``
-    (S,) s and ``"b"`` (S, 3) output unit, the piecewise-constant bias segments.
+    (S,) s and ``"b"`` (S, 3) output unit, the piecewise-constant bias segments; acc_bias (3,) m/s^2 and
+    acc_bias_std (3,): the accelerometer's bias (body frame, it reads ``f + acc_bias``) and its 1-sigma.
     """
 
     calibration: GyroCalibration
@@ -142,6 +146,8 @@ class SmootherResult:
     residuals: SmootherResiduals
     stats: dict[str, Any] = field(default_factory=dict)
     bias_path: dict[str, np.ndarray] = field(default_factory=dict)
+    acc_bias: np.ndarray | None = None
+    acc_bias_std: np.ndarray | None = None
 
     @property
     def matrix(self):
@@ -180,13 +186,14 @@ class SolveOptions:
 @dataclass
 class WindowPrior:
     """Prior of a window: the mean ``theta`` (12,) of (D, b at the window's start), the first knot's attitude
-    ``q0`` (None: no attitude prior) and velocity ``v0`` (3,), and the information ``info`` (18, 18) of
-    (attitude perturbation of q0, v0, theta)."""
+    ``q0`` (None: no attitude prior) and velocity ``v0`` (3,), the accelerometer's bias ``ba`` (3,) m/s^2, and the
+    information ``info`` (21, 21) of (attitude perturbation of q0, v0, theta, ba)."""
 
     theta: np.ndarray
     info: np.ndarray
     q0: np.ndarray | None
     v0: np.ndarray
+    ba: np.ndarray
 
 
 @dataclass
@@ -205,8 +212,9 @@ class WindowInput:
 @dataclass
 class WindowSolution:
     """A solved window: ``theta`` (D, b at its end), ``covariance`` (12, 12), the marginal information
-    ``info`` (18, 18) of (attitude at the last knot, its velocity, theta) for the next window, knot attitudes,
-    velocities and per-sample attitude, the field (field mode), residuals, stats and the bias segments."""
+    ``info`` (21, 21) of (attitude at the last knot, its velocity, theta, ba) for the next window, knot attitudes,
+    velocities and per-sample attitude, the field (field mode), residuals, stats, the bias segments and the
+    accelerometer's bias ``acc_bias`` (3,) m/s^2 with its covariance ``acc_bias_cov`` (3, 3)."""
 
     theta: np.ndarray
     covariance: np.ndarray
@@ -219,6 +227,8 @@ class WindowSolution:
     stats: dict
     bias_t: np.ndarray
     bias_b: np.ndarray
+    acc_bias: np.ndarray
+    acc_bias_cov: np.ndarray
 
 
 # ----------------------------------------------------------------------------------------------- window pieces
@@ -253,13 +263,15 @@ class _Grid:
 
 @dataclass
 class _Lin:
-    """The linearisation point: knot attitudes, velocities, D (9,), bias segments (S, 3), field (3,)."""
+    """The linearisation point: knot attitudes, velocities, D (9,), bias segments (S, 3), field (3,), the
+    accelerometer's bias (3,) m/s^2."""
 
     qbar: np.ndarray
     v: np.ndarray
     D: np.ndarray
     b: np.ndarray
     m: np.ndarray
+    ba: np.ndarray
 
 
 @dataclass
@@ -331,8 +343,9 @@ class _Linearised:
     n_acc: np.ndarray
     n_mag: np.ndarray
     mag_white: np.ndarray | None = None  #: heading mode: the white part of each knot's heading noise, rad
-    #: d(whitened accelerometer residual)/d[vec(E), ba] per interval (K-1, 3, 12): the accelerometer's scale and
-    #: misalignment error and its bias, which the smoother does not estimate but whose uncertainty it carries
+    #: d(whitened accelerometer residual)/d[vec(E), ba] per interval (K-1, 3, 12), or d/d vec(E) (K-1, 3, 9)
+    #: when the bias is estimated: the accelerometer's errors the smoother does not estimate but whose
+    #: uncertainty it carries
     acc_err: np.ndarray | None = None
 
 
@@ -353,13 +366,14 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
                       (1.0 / (cfg.gyro_noise * np.sqrt(dts)))[:, None]])
     # motion: the accelerometer's velocity increment and the Ornstein-Uhlenbeck velocity prior (the EKF's)
     Rb = qt.to_matrix(lin.qbar)
-    F, JF, n_acc, T, GC = velocity_increments(t, log.acc, pre, knots, step, error_jacobian=True)
+    # the accelerometer through the bias at the linearisation point; C_k (GC's last block) carries the step
+    F, JF, n_acc, T, GC = velocity_increments(t, log.acc - lin.ba, pre, knots, step, error_jacobian=True)
     phi = np.exp(-T / cfg.vel_tau)
     sig_a = np.sqrt(cfg.acc_noise**2 * T**2 / np.maximum(n_acc, 1) + (cfg.acc_bias * T) ** 2)
     w_acc = np.where(n_acc > 0, 1.0 / sig_a, 0.0)
     w_motion = inl_motion / (cfg.vel_std * np.sqrt(1.0 - phi**2))
-    motion = np.hstack([Rb[:-1].reshape(-1, 9), F, JF.reshape(-1, 36), (cfg.gravity * T)[:, None], w_acc[:, None],
-                        phi[:, None], w_motion[:, None]])
+    motion = np.hstack([Rb[:-1].reshape(-1, 9), F, JF.reshape(-1, 36), GC[:, :, 9:].reshape(-1, 9),
+                        (cfg.gravity * T)[:, None], w_acc[:, None], phi[:, None], w_motion[:, None]])
     # rest: no rotation (the residual motion rest_rate_std, rad/s, times the gyro's scale in its output unit, as
     # the EKF's zero-rate update) and no velocity (zupt_std 0: no zero-velocity term, as the EKF)
     scale = float(np.mean(np.abs(np.diag(D))))
@@ -396,14 +410,14 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
             mag_block = np.hstack([Rb.transpose(0, 2, 1).reshape(-1, 9), mbar, w[:, None],
                                    np.full((K, 1), cfg.mag_robust)])
     d0 = np.zeros(3) if prior.q0 is None else -chart_inv(qt.multiply(qt.conjugate(lin.qbar[0]), prior.q0))
-    e0 = np.concatenate([d0, -prior.v0, lin.D - prior.theta[:9], lin.b[0] - prior.theta[9:]])
+    e0 = np.concatenate([d0, -prior.v0, lin.D - prior.theta[:9], lin.b[0] - prior.theta[9:], lin.ba - prior.ba])
     seg_dt = np.diff(grid.seg_t)
     blocks = dict(gyro=gyro, motion=motion, rest=rest_block, mag=mag_block, prior_e=e0, prior_W=W.T,
                   gauge_u=Rb[0].T @ np.array([0.0, 0.0, 1.0]), gauge_w=gauge_w,
                   robust=[cfg.acc_robust, lam], rw_e=np.diff(lin.b, axis=0),
                   rw_w=1.0 / (cfg.bias_rw * np.sqrt(seg_dt)) if grid.S > 1 else np.zeros(0))
     # whitened accelerometer residuals' sensitivity to the accelerometer's own errors (consider terms)
-    acc_err = w_acc[:, None, None] * (Rb[:-1] @ GC)
+    acc_err = w_acc[:, None, None] * (Rb[:-1] @ (GC if cfg.smoother_acc_bias == "consider" else GC[:, :, :9]))
     return _Linearised(blocks, pre, qs, n_acc, n_mag, white, acc_err)
 
 
@@ -428,6 +442,8 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
         raise ValueError(f"unknown robust loss {cfg.robust_loss!r}; use 'cauchy', 'huber' or 'none'")
     if opts.mag_mode not in MAG_MODES:
         raise ValueError(f"mag_mode must be one of {', '.join(MAG_MODES)}, not {opts.mag_mode!r}")
+    if cfg.smoother_acc_bias not in ("estimate", "consider"):
+        raise ValueError(f"unknown smoother_acc_bias {cfg.smoother_acc_bias!r}; use 'estimate' or 'consider'")
     grid = _Grid.of(t, win.knots, win.step, cfg.bias_rw, opts.bias_segment)
     prior = win.prior
     theta = np.asarray(win.theta_lin, float)
@@ -435,7 +451,8 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
     if prior.q0 is not None:
         # continue the previous window: rotate the initial trajectory onto its last attitude
         qbar = qt.normalize(qt.multiply(qt.multiply(prior.q0, qt.conjugate(qbar[0])), qbar))
-    lin = _Lin(qbar, np.zeros((K, 3)), theta[:9].copy(), np.tile(theta[9:], (grid.S, 1)), np.zeros(3))
+    lin = _Lin(qbar, np.zeros((K, 3)), theta[:9].copy(), np.tile(theta[9:], (grid.S, 1)), np.zeros(3),
+               np.asarray(prior.ba, float).copy())
     pre0 = preintegrate(t, log.gyro, lin.D.reshape(3, 3), lin.b[grid.seg], grid.knots, grid.step)
     mag = _mag_setup(log, spread(lin.qbar, pre0, grid.knots, t, grid.step), opts, prior.q0 is None)
     if mag.mode == "field":
@@ -472,6 +489,9 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
         fixed = im[1:2]
     else:
         fixed = im[:0]
+    estimate_ba = cfg.smoother_acc_bias == "estimate"
+    if not estimate_ba:
+        fixed = np.r_[fixed, xl.indices("dba").ravel()]
 
     stats = {"iterations": 0, "outer": 0, "status": None, "n_knots": K, "bias_segments": grid.S, "ipopt_time": 0.0,
              "mag_used": mag.mode != "off", "mag_mode": mag.mode, "steps": []}
@@ -497,7 +517,8 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
             v0_std = cfg.vel_std if prior.q0 is None else 1.0 / np.sqrt(max(np.diag(prior.info)[3:6].min(), 1e-12))
             lin.v = initial_velocity(dv, mo["w_acc"][:, 0], mo["phi"][:, 0], mo["w_motion"][:, 0], v0_std)
         p = problem.p.pack(**lz.blocks)
-        x0 = xl.pack(delta=np.zeros((K, 3)), v=lin.v, dD=np.zeros(9), db=np.zeros((grid.S, 3)), m=lin.m)
+        x0 = xl.pack(delta=np.zeros((K, 3)), v=lin.v, dD=np.zeros(9), db=np.zeros((grid.S, 3)), dba=np.zeros(3),
+                     m=lin.m)
         lbx[fixed] = ubx[fixed] = x0[fixed]
         t0 = time.perf_counter()
         sol = problem.solver(x0=x0, p=p, lbx=lbx, ubx=ubx)
@@ -513,9 +534,11 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
         xs = xl.unpack(x)
         delta = xs["delta"]
         # the calibration's step in units of its prior sigma (unit-free: a deg/s gyro settles like a rad/s one)
-        dth = np.concatenate([xs["dD"].ravel() / th_scale[:9], (xs["db"] / th_scale[9:]).ravel()])
+        dth = np.concatenate([xs["dD"].ravel() / th_scale[:9], (xs["db"] / th_scale[9:12]).ravel(),
+                              xs["dba"].ravel() / th_scale[12:]])
         lin.qbar = qt.normalize(qt.multiply(lin.qbar, chart(delta)))
         lin.v, lin.D, lin.b, lin.m = xs["v"], lin.D + xs["dD"].ravel(), lin.b + xs["db"], xs["m"].ravel()
+        lin.ba = lin.ba + xs["dba"].ravel()
         step_th, step_att = float(np.abs(dth).max()), float(np.abs(delta).max())
         stats["last_step"] = max(step_th, step_att)
         stats["steps"].append((int(st.get("iter_count", 0)), step_th, step_att))
@@ -548,38 +571,49 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
     # at the last linearisation point: x's perturbations are the last (negligible) step
     lz = _linearise(log, grid, lin, mag, cfg, prior, W, gauge_w, rest, inl_o, inl_m, lam)
     p = problem.p.pack(**lz.blocks)
-    x = xl.pack(delta=np.zeros((K, 3)), v=lin.v, dD=np.zeros(9), db=np.zeros((grid.S, 3)), m=lin.m)
+    x = xl.pack(delta=np.zeros((K, 3)), v=lin.v, dD=np.zeros(9), db=np.zeros((grid.S, 3)), dba=np.zeros(3),
+                m=lin.m)
     rg, ra, ro, rr, rm = _residuals(problem, x, p, mag.mode)
     w_o = inl_o**2 * (lam * irls_weight(np.sum(ro**2, axis=1), cfg.acc_robust, opts.loss) + 1 - lam)
     w_m = None
     if rm is not None:
         used = lz.n_mag > 0
         w_m = used * inl_m * (lam * irls_weight(np.sum(rm**2, axis=1), _mag_col(lz, mag, "c"), opts.loss) + 1 - lam)
-    consider = np.r_[np.full(9, cfg.acc_matrix_std), np.full(3, cfg.acc_offset_std)]
+    consider = np.full(9, cfg.acc_matrix_std)
+    if not estimate_ba:
+        consider = np.r_[consider, np.full(3, cfg.acc_offset_std)]
     cov, info, cstats = _covariance(problem, x, p, lz, W, gauge_w, fixed, (rg, ra, ro, rr, rm), rest, grid, mag,
-                                    consider)
+                                    consider, estimate_ba)
+    if not estimate_ba:
+        # the bias held where the prior has it: its information goes on unchanged
+        cov = np.pad(cov, ((0, 3), (0, 3)))
+        cov[12:, 12:] = np.linalg.inv(prior.info[18:, 18:])
+        info = np.pad(info, ((0, 3), (0, 3)))
+        info[18:, 18:] = prior.info[18:, 18:]
     stats.update(cstats)
     stats["rest_intervals"] = int(rest.sum())
     stats["outliers"] = {"motion": int(np.sum(inl_o < 1)), "mag": int(np.sum((inl_m == 0) & (lz.n_mag > 0))),
                          "mag_used": int(np.sum((inl_m > 0) & (lz.n_mag > 0)))}
     quat = spread(lin.qbar, lz.pre, grid.knots, t, grid.step)
     res = SmootherResiduals(rg, ra, ro, w_o, rm, w_m)
-    return WindowSolution(np.concatenate([lin.D, lin.b[-1]]), cov, info, lin.qbar, lin.v, quat,
-                          lin.m.copy() if mag.mode == "field" else None, res, stats, grid.seg_t, lin.b.copy())
+    return WindowSolution(np.concatenate([lin.D, lin.b[-1]]), cov[:12, :12], info, lin.qbar, lin.v, quat,
+                          lin.m.copy() if mag.mode == "field" else None, res, stats, grid.seg_t, lin.b.copy(),
+                          lin.ba.copy(), cov[12:, 12:])
 
 
 def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, residuals, rest, grid: _Grid,
-                mag: _Mag, consider_std=None):
-    """Marginal covariance of (D, b at the end) and information of (last attitude, last velocity, D, b) for the
-    next window, from the Gauss-Newton Hessian at the optimum (module docstring).
+                mag: _Mag, consider_std=None, estimate_ba=True):
+    """Marginal covariance of (D, b at the end, the accelerometer's bias) and information of (last attitude, last
+    velocity, D, b, ba) for the next window, from the Gauss-Newton Hessian at the optimum (module docstring).
 
     Each residual group g (gyro, acc, motion, rest, mag, bias_rw) has ``s_g = chi2_g / (m_g - p_g)``, its
     chi-square per degree of freedom: ``m_g`` residuals, ``p_g = tr(H^-1 H_g)`` the parameters they determine
     (estimated with Rademacher probes).  Where ``s_g > 1`` the noise of that group was understated and the
-    covariance of the estimate is the sandwich ``H^-1 (sum_g s_g H_g + H_prior) H^-1``.  ``consider_std`` (12,):
-    1-sigma of the accelerometer's errors [vec(E), ba] that the smoother does not estimate; their effect on the
-    estimate is added.  Returns (cov 12x12,
-    info 18x18, stats)."""
+    covariance of the estimate is the sandwich ``H^-1 (sum_g s_g H_g + H_prior) H^-1``.  ``consider_std`` (9,):
+    1-sigma of the accelerometer's scale/misalignment error vec(E), which the smoother does not estimate; its
+    effect on the estimate is added, and of the bias too (12,) when it is not estimated (``estimate_ba`` False:
+    the bias is among the ``fixed`` variables).  Returns (cov of (D, b[, ba]) 15x15 or 12x12, info of (last
+    attitude, last velocity, D, b[, ba]) 21x21 or 18x18, stats)."""
     n = problem.x.size
     S = grid.S
     blocks = problem.blocks
@@ -614,6 +648,7 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
     # attitude and velocity: the rest (attitude and velocity at the knots) is banded and factorises cheaply
     xl = problem.x
     wide = np.r_[xl.indices("delta")[-1], xl.indices("v")[-1], xl.indices("dD").ravel(), xl.indices("db").ravel(),
+                 xl.indices("dba").ravel() if estimate_ba else np.zeros(0, int),
                  np.setdiff1d(xl.indices("m").ravel(), fixed)]
     keep = np.ones(n, bool)
     keep[wide] = False
@@ -654,17 +689,19 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
         groups[name] = {"chi2": round(s_sum, 3), "m": m_g, "p": round(lev, 1), "s": round(s_g, 3)}
         if s_g > 1.0:
             cov_w += (s_g - 1.0) * (X.T @ (Ho @ X))
-    sel = np.r_[0:15, 15 + 3 * (S - 1): 15 + 3 * S]  # last attitude, last velocity, D, the last segment's b
+    # last attitude, last velocity, D, the last segment's b, the accelerometer's bias
+    sel = np.r_[0:15, 15 + 3 * (S - 1): 15 + 3 * S, 15 + 3 * S: (18 if estimate_ba else 15) + 3 * S]
     C = cov_w[np.ix_(sel, sel)]
     C = 0.5 * (C + C.T)
     reported = C[6:, 6:].copy()
     if consider_std is not None and "acc" in Jg:
-        # the accelerometer's scale/misalignment error and bias are not estimated but uncertain (Schmidt, as the
-        # EKF's consider state): the estimate moves by -H^-1 J^T dr/dc per unit of them, and the reported
-        # covariance gains that times their variance (not the information handed to the next window, which
-        # would count the same error once per window).  The rows of acc_err are those of Jg["acc"]: one block
-        # of 3 per knot interval
-        Uc = solve(np.asarray(Jg["acc"].T @ lz.acc_err.reshape(-1, 12))[order])[len(nuis):][sel[6:]]
+        # the accelerometer's scale/misalignment error is not estimated but uncertain (Schmidt, as the EKF's
+        # consider state): the estimate moves by -H^-1 J^T dr/dc per unit of it, and the reported covariance
+        # gains that times its variance (not the information handed to the next window, which would count the
+        # same error once per window).  The rows of acc_err are those of Jg["acc"]: one block of 3 per knot
+        # interval
+        nc = lz.acc_err.shape[2]
+        Uc = solve(np.asarray(Jg["acc"].T @ lz.acc_err.reshape(-1, nc))[order])[len(nuis):][sel[6:]]
         reported += (Uc * np.asarray(consider_std, dtype=float) ** 2) @ Uc.T
     total = sum(c for c, _ in chi.values())
     dof_all = sum(m for _, m in chi.values()) + np.linalg.matrix_rank(Hp_local) - len(order)
@@ -802,8 +839,10 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
     cov = prior_cal.covariance if prior_cal.covariance is not None else factory_prior(prior_cal.matrix)
     info = np.zeros((N_PRIOR, N_PRIOR))
     info[3:6, 3:6] = np.eye(3) / cfg.vel_std**2  # the velocity prior's stationary distribution
-    info[6:, 6:] = np.linalg.inv(cov)
-    prior = WindowPrior(theta, info, None, np.zeros(3))
+    info[6:18, 6:18] = np.linalg.inv(cov)
+    # the accelerometer's bias (constant over the log): the EKF's prior; 0 holds it (nearly) fixed
+    info[18:, 18:] = np.eye(3) / max(cfg.acc_offset_std, 1e-6) ** 2
+    prior = WindowPrior(theta, info, None, np.zeros(3), np.zeros(3))
     quat = np.empty((n, 4))
     knot_t, knot_q, knot_v, windows, parts, bias_t, bias_b = [], [], [], [], [], [], []
     sol = None
@@ -827,7 +866,7 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
             q_init = initial_attitude(sub_log, pre0.dq, knots, init_tau, opts.field_ned if mag_mode != "off" else None)
         sol = _solve_window(WindowInput(sub_log, knots, step, q_init, theta_lin, prior), opts)
         cov = sol.covariance
-        prior = WindowPrior(sol.theta, sol.info, sol.knot_quat[-1], sol.knot_velocity[-1])
+        prior = WindowPrior(sol.theta, sol.info, sol.knot_quat[-1], sol.knot_velocity[-1], sol.acc_bias)
         sol.stats["samples"] = (int(lo), int(hi))
         windows.append(sol.stats)
         quat[lo:hi] = sol.quat
@@ -860,4 +899,5 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
                                   cat("mag_weight"))
     return SmootherResult(cal, log.t.copy(), quat, np.concatenate(knot_t), np.concatenate(knot_q),
                           np.concatenate(knot_v), sol.field_ned, residuals, stats,
-                          {"t": np.concatenate(bias_t), "b": np.concatenate(bias_b)})
+                          {"t": np.concatenate(bias_t), "b": np.concatenate(bias_b)}, sol.acc_bias.copy(),
+                          np.sqrt(np.diag(sol.acc_bias_cov)))

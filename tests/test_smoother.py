@@ -145,7 +145,8 @@ def test_heading_residual_sees_only_the_rotation_about_the_vertical():
 
     def heading_res(world_eps):
         delta = np.einsum("kji,j->ki", R, world_eps)  # body-frame perturbation of a world-frame rotation
-        x = problem.x.pack(delta=delta, v=np.zeros((K, 3)), dD=np.zeros(9), db=np.zeros((1, 3)), m=np.zeros(3))
+        x = problem.x.pack(delta=delta, v=np.zeros((K, 3)), dD=np.zeros(9), db=np.zeros((1, 3)), dba=np.zeros(3),
+                           m=np.zeros(3))
         return np.asarray(problem.residuals(x, p)[4]).ravel()
 
     np.testing.assert_allclose(heading_res(np.array([0.05, -0.03, 0.0])), 0.1, atol=1e-12)
