@@ -154,7 +154,8 @@ def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration |
     ``(I + E) f`` with each entry of E drawn N(0, acc_scale^2) (scale and misalignment errors).  ``mag_wander``
     (rad): the field's heading wanders by an Ornstein-Uhlenbeck angle of this std and correlation time
     ``mag_wander_tau`` s about the vertical (an indoor field's inhomogeneity as the sensor moves through it).
-    Each extra error is drawn after everything else, and only when it is non-zero.  ``truth`` is
+    Each extra error is drawn only when it is non-zero; ``log.meta["true_acc_bias"]`` (3,) m/s^2 and
+    ``["true_acc_matrix"]`` (3, 3) hold the accelerometer's (it reads ``matrix @ (f + bias + noise)``).  ``truth`` is
     the true gyro calibration (default: :func:`random_calibration` with 1 % matrix errors).  ``config`` is a
     :class:`FlightConfig` or any config with a ``trajectory(rng)`` method: :class:`sim.motion.HandheldConfig`
     (hand-held motion with sustained linear acceleration), :class:`sim.motion.DroneConfig` (a multicopter).
@@ -165,15 +166,20 @@ def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration |
         cfg = dataclasses.replace(cfg, **overrides)
     traj = cfg.trajectory(rng) if hasattr(cfg, "trajectory") else flight_trajectory(cfg, rng)
     truth = truth if truth is not None else random_calibration(rng)
+    acc_b = acc_bias * rng.standard_normal(3) if acc_bias > 0 else np.zeros(3)
     log = simulate_imu(
         traj,
         GyroModel(truth, noise_std=gyro_noise * np.sqrt(cfg.rate), bias_rw=bias_rw),
-        AccelModel(noise_std=acc_noise, bias=acc_bias * rng.standard_normal(3) if acc_bias > 0 else np.zeros(3)),
+        AccelModel(noise_std=acc_noise, bias=acc_b),
         MagModel(noise_std=mag_noise) if with_mag else None,
         rng=rng,
     )
+    acc_m = np.eye(3)
     if acc_scale > 0:
-        log.acc = log.acc @ (np.eye(3) + acc_scale * rng.standard_normal((3, 3))).T
+        acc_m = np.eye(3) + acc_scale * rng.standard_normal((3, 3))
+        log.acc = log.acc @ acc_m.T
+    # the accelerometer's own errors: it reads true_acc_matrix @ (f + true_acc_bias + noise)
+    log.meta["true_acc_bias"], log.meta["true_acc_matrix"] = acc_b, acc_m
     if mag_wander > 0 and log.mag is not None:
         dt = np.diff(log.t, prepend=log.t[0])
         phi = np.exp(-dt / mag_wander_tau)

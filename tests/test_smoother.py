@@ -350,6 +350,9 @@ def test_refine_command_with_smoother(tmp_path, capsys, monkeypatch):
                         str(tmp_path / "att.csv")]) == 0
     sm = GyroCalibration.load(tmp_path / "sm.json")
     assert sm.method == "smoother"
+    # the hand-held profile carries the accelerometer's bias in the covariance: the smoother's is its prior
+    assert sm.diagnostics["acc_bias_mode"] == "consider" and sm.diagnostics["acc_bias"] == [0.0, 0.0, 0.0]
+    np.testing.assert_allclose(sm.diagnostics["acc_bias_std"], NoiseConfig().acc_offset_std)
     assert _nees(sm, truth) < NEES_999
     att = np.loadtxt(tmp_path / "att.csv", delimiter=",", skiprows=1)
     assert att.shape == (len(log), 5)
@@ -427,3 +430,34 @@ def test_broad_cuts_converge_and_beat_the_ekf(name, bound):
     assert np.abs(res.calibration.matrix - np.eye(3)).max() < 0.02
     err = np.abs(res.calibration.matrix - np.eye(3)).ravel()
     assert np.all(err <= 3 * res.calibration.std[:9] + 0.005), (err, res.calibration.std[:9])
+
+
+def test_multicopter_accelerometer_bias_is_estimated():
+    """Issue #11: under the vehicle profile the smoother estimates the accelerometer's bias (a multicopter's
+    specific force is thrust along body z: left out, the bias went into D, and 10 of 20 simulated drone flights
+    ended with D further from the truth).  A 4-min flight with a 0.1 m/s^2 bias on every axis and a D 1-2 % off:
+    the bias within 3 sigma per axis, its vertical component learnt, D nearer the truth than its start;
+    considered instead, the bias stays at 0 with its prior sigma."""
+    from sim.flight import offset_calibration
+    from sim.motion import DroneConfig
+
+    rng = np.random.default_rng(7)
+    truth = offset_calibration(rng)
+    log = simulate_flight(DroneConfig(duration=240.0), truth=truth, rng=rng, bias_rw=0.0)
+    true_ba = np.array([0.1, -0.1, 0.1])
+    log.acc = log.acc + true_ba
+    start = GyroCalibration(np.eye(3), np.zeros(3), np.diag([0.015**2] * 9 + [0.01**2] * 3))
+    noise = NoiseConfig.vehicle()
+    res = smooth(log, start, noise, mag_field_ned=FIELD_NED)
+    assert np.all(np.abs(res.acc_bias - true_ba) < 3 * res.acc_bias_std), (res.acc_bias, res.acc_bias_std)
+    # the vertical bias is learnt (measured sigma 0.031 against the prior's 0.05); a horizontal one cannot be
+    # told from a tilt while the vehicle stays near level (0.048)
+    assert res.acc_bias_std[2] < 0.7 * noise.acc_offset_std < 0.9 * noise.acc_offset_std < res.acc_bias_std[:2].min()
+    d0, d1 = np.linalg.norm(np.eye(3) - truth.matrix), np.linalg.norm(res.matrix - truth.matrix)
+    assert d1 < d0, (d0, d1)
+    held = smooth(log, start, dataclasses.replace(noise, smoother_acc_bias="consider"), mag_field_ned=FIELD_NED)
+    np.testing.assert_array_equal(held.acc_bias, 0.0)
+    np.testing.assert_allclose(held.acc_bias_std, noise.acc_offset_std)
+    with pytest.raises(ValueError, match="unknown smoother_acc_bias 'both'; use 'estimate' or 'consider'"):
+        smooth(log.slice(0, 1000), start, dataclasses.replace(noise, smoother_acc_bias="both"),
+               mag_field_ned=FIELD_NED)

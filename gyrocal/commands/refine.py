@@ -204,6 +204,9 @@ def run(args):
         "mag_ref_ned": None if ekf.mag_ref is None else ekf.mag_ref.tolist(),
         "start": start.method,
         "acc_norm_error": acc_norm,
+        # the accelerometer's bias as the filter estimated it, m/s^2, body frame (it reads f + bias)
+        "acc_bias": np.asarray(ekf.acc_bias, dtype=float).tolist(),
+        "acc_bias_std": np.asarray(res["acc_bias_std"][-1], dtype=float).tolist(),
     })
     cal.unit = start.unit
     label = "EKF"
@@ -214,7 +217,9 @@ def run(args):
                               use_mag=mag is not None, knot_interval=args.knot_interval, options=ekf.options)
         ekf_cal, cal, res = cal, sm.calibration, {**res, "quat": sm.quat}
         cal.diagnostics = {**ekf_cal.diagnostics, **cal.diagnostics,
-                           "std_ratio_to_start": (cal.std / start_std).tolist()}
+                           "std_ratio_to_start": (cal.std / start_std).tolist(),
+                           "acc_bias": sm.acc_bias.tolist(), "acc_bias_std": sm.acc_bias_std.tolist(),
+                           "acc_bias_mode": noise.smoother_acc_bias}
         shrink = cal.std / start_std
         cal.unit = start.unit
         label = "smoother"
