@@ -42,12 +42,11 @@ class NoiseConfig:
         band, one 0.3 % off a conservative one;
     smoother_acc_bias: how the batch smoother treats the accelerometer's bias: "estimate" (a constant of the log,
         prior N(0, acc_offset_std^2), as the EKF's state) or "consider" (held at 0, its uncertainty carried in the
-        covariance).  Hand-held: "consider": the smoother's velocity prior is not widened in vigorous motion as
-        the EKF's is (``motion_tau``), and on BROAD's fast-translation trials 15 and 16 the estimate went 8 sigma
-        from its prior (-0.38 m/s^2, 2.2 deg of inclination on trial 15); vehicle: "estimate": a multicopter's
-        specific force is thrust along body z, so the accelerometer's errors on that axis act as a constant bias
-        that, unestimated, the smoother took into D (6 simulated flights: 3 ended with D further from the truth,
-        none with it estimated);
+        covariance).  Estimated, on BROAD the smoother's mean total RMSE went from 1.62 to 1.48 deg (trials 10 and
+        15, translation, 1.6-1.8 to 0.8-1.1; 16 0.86 to 0.99, 25 1.15 to 1.35) and, on simulated multicopter
+        flights (thrust along body z, so the accelerometer's errors on that axis act as one constant bias that,
+        considered, went into D), 10 of 19 flights ending with D further from the truth became none.  Chosen
+        looking at all 11 BROAD trials (15 showed the need for the smoother's ``motion_tau`` widening);
     vel_std: stationary std of each world-frame velocity component, m/s (the Ornstein-Uhlenbeck prior that
         ties the tilt to gravity: linear acceleration is the derivative of a velocity this large);
     vel_tau: correlation time of the velocity, s;
@@ -96,7 +95,7 @@ class NoiseConfig:
     acc_robust: float = 3.0
     mag_robust: float = 3.0
     robust_refit: bool = True
-    smoother_acc_bias: str = "consider"
+    smoother_acc_bias: str = "estimate"
 
     @classmethod
     def handheld(cls, **changes):
@@ -117,8 +116,7 @@ class NoiseConfig:
         D_yy from the wrong cause (2.5x overconfident there).  The prior is widened to 6 m/s with 3 s: chosen
         on 20 simulated 10-min flights (seed 0), it held on 20 others (seed 1) and on faster (12 m/s, 6 m/s^2)
         and slower (3 m/s) flights: no run ended with D further from the truth than its start."""
-        return replace(cls(vel_std=6.0, vel_tau=3.0, bias_rw=5e-5, zupt_std=0.0, smoother_acc_bias="estimate"),
-                       **changes)
+        return replace(cls(vel_std=6.0, vel_tau=3.0, bias_rw=5e-5, zupt_std=0.0), **changes)
 
     @classmethod
     def bench(cls, **changes):

@@ -11,8 +11,8 @@ An EKF only looks backwards; for a recorded log the whole-trajectory MAP estimat
   accelerometer measures the velocity increment between knots (noise ``acc_noise`` per sample and ``acc_bias``),
   so linear acceleration is motion and only a tilt error that persists is corrected; its bias ``ba`` (body frame,
   m/s^2, constant over the log) is estimated from the prior N(0, ``acc_offset_std``^2) per axis, as the EKF's
-  bias state is, or held at 0 with its uncertainty carried in the covariance (``NoiseConfig.smoother_acc_bias``:
-  estimated under the vehicle profile, considered under the hand-held one; the config says why);
+  bias state is (``NoiseConfig.smoother_acc_bias="consider"``: held at 0, its uncertainty carried in the
+  covariance);
 * the magnetometer, by default the heading of each knot window's world-frame mean field (``mag_noise`` per
   sample, ``mag_heading_noise`` density and the tilt's own error projected on the heading; only the rotation
   about the vertical enters, so a disturbed field never tilts the attitude; north is the given field's heading
@@ -32,7 +32,8 @@ Robust pass and refit: the first solve puts a robust loss (``NoiseConfig.robust_
 ``EKFOptions.mag_heading_th``, on the 3-D field ``mag_robust`` standard deviations) so that motion the velocity
 prior does not allow (a throw, an impact) and magnetic disturbances lose their influence; then
 (``robust_refit``) the motion terms beyond the chi-square gate ``chi2_gate`` are down-weighted to it (as the
-EKF's innovations are), the magnetometer terms beyond it (or, for the heading, beyond the heading gate) are
+EKF's innovations are) and the velocity prior is widened where the motion is vigorous, by the mean normalised
+residual over ``motion_tau`` (as the EKF widens it), the magnetometer terms beyond it (or, for the heading, beyond the heading gate) are
 dropped, the rests are detected again through the robust solution's calibration, and the result is refitted by
 plain least squares, relinearised to the fixed point.  The reported estimate is that refit's optimum.
 
@@ -549,6 +550,13 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
             _, _, ro, _, rm = _residuals(problem, x, p, mag.mode)
             s_o = np.sum(ro**2, axis=1)
             inl_o = np.where(s_o > gate_o, np.sqrt(gate_o / np.maximum(s_o, 1e-300)), 1.0)
+            if cfg.motion_tau > 0:
+                # the EKF's widening of the velocity prior in vigorous motion (NoiseConfig.motion_tau): the mean
+                # normalised residual over about motion_tau (never below 1) scales the prior's variance; without
+                # it the accelerometer's bias, estimated, took up fast translation (BROAD 15: 8 sigma)
+                n_w = max(1, int(round(cfg.motion_tau / np.median(np.diff(t[grid.knots])))))
+                sm_ = np.convolve(s_o / 3.0, np.ones(n_w) / n_w, mode="same")
+                inl_o = np.minimum(inl_o, 1.0 / np.sqrt(np.clip(sm_, 1.0, 100.0)))
             if rm is not None:
                 s_m = np.sum(rm**2, axis=1)
                 keep = s_m < gate_m

@@ -350,9 +350,10 @@ def test_refine_command_with_smoother(tmp_path, capsys, monkeypatch):
                         str(tmp_path / "att.csv")]) == 0
     sm = GyroCalibration.load(tmp_path / "sm.json")
     assert sm.method == "smoother"
-    # the hand-held profile carries the accelerometer's bias in the covariance: the smoother's is its prior
-    assert sm.diagnostics["acc_bias_mode"] == "consider" and sm.diagnostics["acc_bias"] == [0.0, 0.0, 0.0]
-    np.testing.assert_allclose(sm.diagnostics["acc_bias_std"], NoiseConfig().acc_offset_std)
+    # the smoother's own estimate of the accelerometer's bias (the simulated one has none), no wider than its prior
+    assert sm.diagnostics["acc_bias_mode"] == "estimate"
+    assert np.all(np.abs(sm.diagnostics["acc_bias"]) < 3 * np.array(sm.diagnostics["acc_bias_std"]))
+    assert max(sm.diagnostics["acc_bias_std"]) <= NoiseConfig().acc_offset_std * (1 + 1e-9)
     assert _nees(sm, truth) < NEES_999
     att = np.loadtxt(tmp_path / "att.csv", delimiter=",", skiprows=1)
     assert att.shape == (len(log), 5)
@@ -433,7 +434,7 @@ def test_broad_cuts_converge_and_beat_the_ekf(name, bound):
 
 
 def test_multicopter_accelerometer_bias_is_estimated():
-    """Issue #11: under the vehicle profile the smoother estimates the accelerometer's bias (a multicopter's
+    """Issue #11: the smoother estimates the accelerometer's bias (a multicopter's
     specific force is thrust along body z: left out, the bias went into D, and 10 of 20 simulated drone flights
     ended with D further from the truth).  A 4-min flight with a 0.1 m/s^2 bias on every axis and a D 1-2 % off:
     the bias within 3 sigma per axis, its vertical component learnt, D nearer the truth than its start;
