@@ -53,6 +53,10 @@ class NoiseConfig:
     motion_tau: s; the velocity prior's driving noise is scaled by the mean normalised innovation of the
         accelerometer updates over about this long (never below 1): vigorous motion widens the prior, so that
         only what survives it informs tilt and D (0: fixed prior);
+    gap_ang_acc: rad/s^2, the angular acceleration that a gap in the samples hides: over a step longer than 1.5
+        nominal sample intervals the held rate's rotation is uncertain by 1/2 gap_ang_acc (dt^2 - dt_nominal^2)
+        (at most 0.5 rad) in every direction, so that the measurements after a dropout correct the attitude
+        rather than D (10: a hand's rate of ~3 rad/s changing within ~0.3 s);
     mag_noise: magnetometer white noise, std per sample, magnetometer unit; None: 1 % of the field's norm;
     mag_heading_noise: heading error of the field that is not white per sample (indoor inhomogeneity,
         residual iron), as a density, rad*sqrt(s): a 3 deg error correlated over 2 s is ~0.1;
@@ -83,6 +87,7 @@ class NoiseConfig:
     vel_std: float = 0.5
     vel_tau: float = 0.3
     motion_tau: float = 2.0
+    gap_ang_acc: float = 10.0
     mag_noise: float | None = None
     mag_heading_noise: float = 0.1
     mag_field_noise: float | None = None

@@ -130,7 +130,7 @@ PARAMS = ["gyro_noise", "matrix_rw", "bias_rw", "acc_noise", "acc_bias", "vel_st
           "mag_max_rejection_time", "mag_rejection_factor", "mag_ref_tau", "rest_th_gyr", "rest_th_acc",
           "rest_min_t", "rest_tau", "rest_rate_std", "zupt_std", "init_time", "init_tilt_std",
           "init_heading_std", "max_open_time", "mag_learns_matrix", "mag_heading_th", "mag_heading_reject_time", "mag_bad_share", "motion_tau",
-          "acc_offset_rw"]
+          "acc_offset_rw", "gap_ang_acc", "nominal_dt"]
 PI = {name: i for i, name in enumerate(PARAMS)}
 
 # flags of an update interval (``last_flags`` and the batch result's ``flags``): bit values
@@ -238,6 +238,17 @@ def same_field(norm, dip, ref, norm_th, dip_th):
     return abs(norm - rn) <= norm_th * rn and abs(dip - rd) <= dip_th
 
 
+@njit(cache=_CACHE)
+def gap_rotation_std(dt, dn, ang_acc):
+    """rad: 1-sigma of the rotation a step of ``dt`` s hides when the nominal step is ``dn`` s (the rate is held
+    over it and its real change unknown): 0 up to 1.5 nominal steps, else ``1/2 ang_acc (dt^2 - dn^2)`` (ang_acc
+    rad/s^2, ``NoiseConfig.gap_ang_acc``), at most 0.5 rad (the error state's linear range).  Shared by the EKF
+    and the smoother."""
+    if dt <= 1.5 * dn:
+        return 0.0
+    return min(0.5 * ang_acc * (dt * dt - dn * dn), 0.5)
+
+
 # ---------------------------------------------------------------------------------------------- per sample
 @njit(cache=_CACHE)
 def predict(s, p, u0, u1, u2, dt):
@@ -279,6 +290,13 @@ def predict(s, p, u0, u1, u2, dt):
         for i in range(3):
             for j in range(3):
                 Qa[i * 3 + j] += qa * (A[i, 0] * A[j, 0] + A[i, 1] * A[j, 1] + A[i, 2] * A[j, 2])
+        # a gap in the samples: the rate over it is held, and the rotation it hides is uncertain in every
+        # direction (world frame)
+        sg = gap_rotation_std(dt, p[P_nominal_dt], p[P_gap_ang_acc])
+        if sg > 0.0:
+            Qa[0] += sg * sg
+            Qa[4] += sg * sg
+            Qa[8] += sg * sg
         s[O_T] = T + dt
         s[O_n] += 1.0
         s[O_gyro_sum] += u0

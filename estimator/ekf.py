@@ -34,7 +34,7 @@ from initcal.model import GyroCalibration
 from . import core
 from .config import EKFOptions, NoiseConfig, config_from_dict, factory_prior
 
-STATE_VERSION = 4
+STATE_VERSION = 5
 #: the kernel's counters: CAL.json's diagnostics under these names, ``n_updates`` without the ``n_``
 _COUNTERS = ("n_samples", "n_intervals", "n_acc", "n_acc_downweighted", "n_mag", "n_mag_rejected", "n_mag_forced",
              "n_rest", "n_mag_new_ref")
@@ -156,7 +156,8 @@ class GyroCalEKF(ExtendedKalmanFilter):
             init_time=o.init_time, init_tilt_std=o.init_tilt_std, init_heading_std=o.init_heading_std,
             max_open_time=o.max_open_time, mag_learns_matrix=float(o.mag_learns_matrix),
             mag_heading_th=math.radians(o.mag_heading_th), mag_heading_reject_time=o.mag_heading_reject_time,
-            mag_bad_share=o.mag_bad_share, motion_tau=n.motion_tau, acc_offset_rw=n.acc_offset_rw)
+            mag_bad_share=o.mag_bad_share, motion_tau=n.motion_tau, acc_offset_rw=n.acc_offset_rw,
+            gap_ang_acc=n.gap_ang_acc, nominal_dt=1.0 / self.rate)
         for k, v in vals.items():
             self._p[core.PI[k]] = v
 

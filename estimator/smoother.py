@@ -72,6 +72,7 @@ from initcal.imulog import ImuLog
 from initcal.model import GyroCalibration
 
 from .config import EKFOptions, NoiseConfig, factory_prior
+from .core import gap_rotation_std
 from .ekf import GyroCalEKF
 from .preintegration import (chart, chart_inv, initial_attitude, initial_velocity, knot_indices, knot_windows,
                              preintegrate, rest_intervals, spread, velocity_increments, window_mean)
@@ -363,8 +364,16 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
     # (gyro_noise, output unit/sqrt(Hz)) is whitened through D (the rotation error is inv(D) n T)
     A = qt.multiply(qt.conjugate(lin.qbar[:-1]), lin.qbar[1:])
     A = np.where((np.sum(A * pre.dq, axis=1) < 0)[:, None], -A, A)
+    # a gap in the samples hides a rotation (the EKF's NoiseConfig.gap_ang_acc), in the output unit through D
+    gap_var = np.zeros(K - 1)
+    step_dt = np.diff(t)
+    for j in np.flatnonzero(step_dt > 1.5 / log.rate):
+        k = min(int(np.searchsorted(knots, j, side="right")) - 1, K - 2)
+        gap_var[k] += gap_rotation_std(float(step_dt[j]), 1.0 / log.rate, cfg.gap_ang_acc) ** 2
+    scale = float(np.mean(np.abs(np.diag(D))))
+    w_gyro = 1.0 / np.sqrt(cfg.gyro_noise**2 * dts + scale**2 * gap_var)
     gyro = np.hstack([A, qt.conjugate(pre.dq), pre.jac.reshape(-1, 36), np.broadcast_to(lin.D, (K - 1, 9)),
-                      (1.0 / (cfg.gyro_noise * np.sqrt(dts)))[:, None]])
+                      w_gyro[:, None]])
     # motion: the accelerometer's velocity increment and the Ornstein-Uhlenbeck velocity prior (the EKF's)
     Rb = qt.to_matrix(lin.qbar)
     # the accelerometer through the bias at the linearisation point; C_k (GC's last block) carries the step
@@ -377,7 +386,6 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
                         (cfg.gravity * T)[:, None], w_acc[:, None], phi[:, None], w_motion[:, None]])
     # rest: no rotation (the residual motion rest_rate_std, rad/s, times the gyro's scale in its output unit, as
     # the EKF's zero-rate update) and no velocity (zupt_std 0: no zero-velocity term, as the EKF)
-    scale = float(np.mean(np.abs(np.diag(D))))
     w_rot = np.where(rest, 1.0 / (max(cfg.rest_rate_std, 1e-9) * scale * dts), 0.0)
     w_zupt = np.where(rest & (cfg.zupt_std > 0), 1.0 / max(cfg.zupt_std, 1e-300), 0.0)
     rest_block = np.hstack([A, np.broadcast_to(lin.D, (K - 1, 9)), w_rot[:, None], w_zupt[:, None]])

@@ -211,3 +211,27 @@ def test_run_input_errors(flight):
     with pytest.raises(ValueError, match="run: time stamps must increase strictly"):
         GyroCalEKF().run(bad)
     assert len(GyroCalEKF().run(log)["quat"]) == 100
+
+
+def test_a_gap_in_the_samples_opens_the_attitude():
+    """Odd timing: over a step longer than 1.5 nominal intervals the rate is held and its real change unknown;
+    the attitude's prior covariance grows by (1/2 gap_ang_acc (dt^2 - dt_nominal^2))^2 per axis (capped at
+    0.5 rad), so the measurements after a dropout correct the attitude, not D.  A step of 1.2 intervals (jitter)
+    adds nothing."""
+    acc, mag = np.array([0.0, 0.0, -9.80665]), np.array([0.0, 20.0, 40.0])
+
+    def prior_att(dts):
+        ekf = GyroCalEKF(None, rate=100.0)
+        for _ in range(25):
+            ekf.step(np.zeros(3), acc, mag)
+        ekf.update()
+        for dt in dts:
+            ekf.predict(np.zeros(3), dt)
+        ekf.update()
+        return np.diag(ekf.P_prior[:3, :3])
+
+    base = prior_att([0.01] * 10)
+    a = NoiseConfig().gap_ang_acc
+    np.testing.assert_allclose(prior_att([0.01] * 9 + [0.3]) - base, (0.5 * a * (0.3**2 - 0.01**2)) ** 2, rtol=0.02)
+    np.testing.assert_allclose(prior_att([0.01] * 9 + [1.0]) - base, 0.5**2, rtol=0.02)
+    np.testing.assert_allclose(prior_att([0.01] * 9 + [0.012]), base, rtol=1e-3)

@@ -145,7 +145,7 @@ SCENARIOS = {"clean": lambda f: f, "spikes": _spikes, "gyro_spikes": _gyro_spike
 
 #: bounds the filter meets (deg; dD: max |D - D_true| at the end); measured before/during/after/incl_after/dD:
 #: clean .42/.40/.59/.57/.0011, spikes .42/1.47/1.47/.80/.0035, gyro_spikes .42/25.2/24.9/8.9/.040,
-#: stuck_axis .42/180/65.2/61.8/.126, dropped .42/18.3/10.7/4.9/.030, the three magnetic .42/.45/.59/.57/.0011,
+#: stuck_axis .42/180/65.2/61.8/.126, dropped .42/7.35/.59/.59/.0010, the three magnetic .42/.45/.59/.57/.0011,
 #: heading_jump .42/59.8/.76/.61/.0015, shaking .42/1.78/.86/.85/.0073, taps .42/1.87/1.93/1.66/.0074
 _MAGNETIC = dict(before=1.0, during=1.0, after=1.0, incl_after=0.8, dD=0.005)
 GUARDS = {
@@ -153,7 +153,7 @@ GUARDS = {
     "spikes": dict(before=1.0, during=2.5, after=2.0, incl_after=1.2, dD=0.01),
     "gyro_spikes": dict(before=1.0, during=40.0, after=40.0, incl_after=16.0, dD=0.08),
     "stuck_axis": dict(before=1.0, after=100.0, incl_after=90.0, dD=0.25),
-    "dropped": dict(before=1.0, during=28.0, after=18.0, incl_after=10.0, dD=0.06),
+    "dropped": dict(before=1.0, during=10.0, after=1.0, incl_after=0.8, dD=0.005),
     "magnet": _MAGNETIC, "weak_magnet": _MAGNETIC, "steel": _MAGNETIC,
     "heading_jump": dict(before=1.0, during=62.0, after=1.2, incl_after=0.8, dD=0.005),
     "shaking": dict(before=1.0, during=3.0, after=2.0, incl_after=1.2, dD=0.016),
@@ -167,7 +167,6 @@ NOT_MET = {
     "spikes": "15 s after: 1.47 deg against 0.89 (the 200 uT spikes enter the intervals' mean field)",
     "gyro_spikes": "15 s after: 24.9 deg (inclination 8.9); D ends 4.0 % off (12.6 sigma of its start)",
     "stuck_axis": "15 s after: 65 deg (inclination 62): the tilt does not come back within 50 s; D 12.6 % off",
-    "dropped": "15 s after: 10.7 deg (inclination 4.9); D 3.0 % off (9.5 sigma)",
     "taps": "15 s after: 1.93 deg against 0.89 (inclination 1.66)",
 }
 
@@ -247,7 +246,7 @@ def test_step_agrees_with_run_on_the_fault(runs, name):
 def test_the_filter_sees_the_faults(runs):
     """The flags show what happened: nothing rejected on the clean flight; the magnetometer rejected while a
     magnet or a steel structure disturbs it (and used again after), the 200 uT spikes rejected with their
-    intervals, the field rejected while a stuck or spiking gyro corrupts the heading."""
+    intervals, the field rejected while a stuck or spiking gyro corrupts the heading, and used after a dropout."""
     def frac(name, key, window):
         log, res = runs[name][:2]
         return _frac(res, key, _windows(log)[window])
@@ -260,8 +259,11 @@ def test_the_filter_sees_the_faults(runs):
     for name in ("magnet", "weak_magnet", "steel"):
         assert frac(name, "mag_used", 2) > 0.95, name
     assert 0.1 < frac("spikes", "mag_rejected", 1) < 0.5  # about one interval in four holds a spike
-    for name in ("gyro_spikes", "stuck_axis", "dropped"):
+    for name in ("gyro_spikes", "stuck_axis"):
         assert frac(name, "mag_rejected", 1) > 0.5, name
+    # a dropout opens the attitude (NoiseConfig.gap_ang_acc): the field after it corrects the heading instead of
+    # being taken for a disturbance (measured 1 % of the intervals rejected; more than half without the gap noise)
+    assert frac("dropped", "mag_rejected", 1) < 0.05
 
 
 def test_the_tilt_never_suffers_from_the_magnetometer(runs):

@@ -462,3 +462,27 @@ def test_multicopter_accelerometer_bias_is_estimated():
     with pytest.raises(ValueError, match="unknown smoother_acc_bias 'both'; use 'estimate' or 'consider'"):
         smooth(log.slice(0, 1000), start, dataclasses.replace(noise, smoother_acc_bias="both"),
                mag_field_ned=FIELD_NED)
+
+
+def test_a_dropout_is_a_hidden_rotation_not_a_calibration_error():
+    """Odd timing: a 0.4 s hole and every third sample missing for 19 s of hand-held motion.  The held rate's
+    rotation over a gap is uncertain (``NoiseConfig.gap_ang_acc``, the EKF's model), so the smoother puts the
+    gap's error in the attitude, not in D: 15 s after the dropouts the attitude is within 2 deg of the truth and
+    D within 1.5 % (measured 1.2 deg and 0.9 %; with neither filter modelling the gap, 4.0 deg and 6.9 %)."""
+    from estimator import GyroCalEKF
+    from sim.consistency import MAG_REF
+
+    f = simulate_flight(HandheldConfig(duration=90.0, rest_gap=(60.0, 70.0)), rng=11)
+    keep = np.ones(len(f), bool)
+    keep[3000:3040] = False
+    keep[3300:5000:3] = False
+    log = ImuLog(f.t[keep], f.gyro[keep], f.acc[keep], f.mag[keep], dict(f.units),
+                 {k: v[keep] for k, v in f.truth.items()}, dict(f.meta))
+    start = GyroCalibration(np.eye(3), np.zeros(3), np.diag([0.005**2] * 9 + [0.01**2] * 3))
+    ekf = GyroCalEKF(start, rate=log.rate, mag_ref=MAG_REF)
+    out = ekf.run(log)
+    res = smooth_after_ekf(log, start, ekf.noise, out["quat"], ekf.calibration, mag_field_ned=ekf.mag_ref)
+    after = log.t >= 65.0
+    err = np.degrees(qt.angle_between(res.quat, log.truth["quat"]))
+    assert err[after].max() < 2.0, err[after].max()
+    assert np.abs(res.matrix - log.meta["true_calibration"].matrix).max() < 0.015
