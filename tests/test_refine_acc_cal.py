@@ -73,8 +73,8 @@ def test_an_uncalibrated_accelerometer_that_misreads_gravity_is_reported(files, 
     assert main(["refine", str(tmp / "flight.csv"), "--init", str(tmp / "CAL.json"), "--acc-cal", "none",
                  "--out", str(tmp / "d.json")]) == 0
     err = capsys.readouterr().err
-    assert "the accelerometer reads |f| = 9.917 m/s^2 at the rest at the start, 1.1 % above g = 9.80665" in err
-    assert "it is not calibrated (no --acc-cal, no accelerometer section in --init)" in err
+    assert "the accelerometer reads |f| = 9.917 m/s^2 at the rest at the start, 1.1 % above g = 9.80665;" in err
+    assert "no accelerometer calibration is applied (no --acc-cal, no accelerometer section in --init)" in err
     norm = json.loads((tmp / "d.json").read_text())["gyro"]["diagnostics"]["acc_norm_error"]
     assert norm["measured"] == "rest" and norm["error"] == pytest.approx(0.0112, abs=5e-4)
     assert main(["refine", str(tmp / "flight.csv"), "--init", str(tmp / "CAL.json"), "--out",

@@ -308,10 +308,10 @@ def _accelerometer_norm(args, log, acc_cal, rest, noise):
     if acc_cal is None and where_ and abs(err) > _ACC_NORM_TOL[where_] and not args.quiet:
         at = "at the rest at the start" if where_ == "rest" else "over the log (median)"
         print(f"gyrocal: warning: {args.log}: the accelerometer reads |f| = {(1 + err) * noise.gravity:.3f} m/s^2 "
-              f"{at}, {abs(err) * 100:.1f} % {'above' if err > 0 else 'below'} g = {noise.gravity:g}: it is not "
-              f"calibrated (no --acc-cal, no accelerometer section in --init), and D is learnt against it (the model "
-              f"allows {noise.acc_matrix_std * 100:g} % per entry); `gyrocal calibrate` on a calibration session "
-              f"fits one for --init or --acc-cal", file=sys.stderr)
+              f"{at}, {abs(err) * 100:.1f} % {'above' if err > 0 else 'below'} g = {noise.gravity:g}; no "
+              f"accelerometer calibration is applied (no --acc-cal, no accelerometer section in --init), and D is "
+              f"learnt against it (the model allows {noise.acc_matrix_std * 100:g} % per entry); `gyrocal calibrate` "
+              f"on a calibration session fits one for --init or --acc-cal", file=sys.stderr)
     return None if not where_ else {"error": err, "measured": where_}
 
 
