@@ -486,3 +486,27 @@ def test_a_dropout_is_a_hidden_rotation_not_a_calibration_error():
     err = np.degrees(qt.angle_between(res.quat, log.truth["quat"]))
     assert err[after].max() < 2.0, err[after].max()
     assert np.abs(res.matrix - log.meta["true_calibration"].matrix).max() < 0.015
+
+
+def test_rest_detector_twin_agrees_with_the_filter_kernel():
+    """The smoother's numpy rest detector (:func:`estimator.preintegration.rest_intervals`) is the EKF kernel's
+    detector over knot intervals: on a hand-held flight with two rests, run on the EKF's own update intervals, the
+    two agree on every interval but where a rest begins or ends (the twin's interval includes its first knot's
+    sample; measured 2 of 597)."""
+    from estimator import GyroCalEKF, core
+    from estimator.preintegration import rest_intervals
+
+    log = simulate_flight(HandheldConfig(duration=60.0, initial_rest=3.0, rest_gap=(30.0, 36.0)), rng=5)
+    truth = log.meta["true_calibration"]
+    ekf = GyroCalEKF(GyroCalibration(truth.matrix, truth.bias, np.diag([1e-6] * 12)), rate=log.rate)
+    res = ekf.run(log)
+    knots = np.flatnonzero(res["update"])
+    kernel = (res["flags"][knots[1:]] & core.F_REST) > 0
+    o = ekf.options
+    twin = rest_intervals(log.t, log.gyro, log.acc, truth.matrix, truth.bias, knots, np.radians(o.rest_th_gyr),
+                          o.rest_th_acc, o.rest_min_t, o.rest_tau)
+    assert kernel.sum() > 30 and twin.sum() > 30
+    edges = np.flatnonzero(np.diff(kernel.astype(int)) != 0)
+    for i in np.flatnonzero(kernel != twin):
+        assert np.min(np.abs(edges - i)) <= 1, (i, edges)
+    assert np.sum(kernel != twin) <= len(edges)
