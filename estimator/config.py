@@ -50,9 +50,10 @@ class NoiseConfig:
     vel_std: stationary std of each world-frame velocity component, m/s (the Ornstein-Uhlenbeck prior that
         ties the tilt to gravity: linear acceleration is the derivative of a velocity this large);
     vel_tau: correlation time of the velocity, s;
-    motion_tau: s; the velocity prior's driving noise is scaled by the mean normalised innovation of the
-        accelerometer updates over about this long (never below 1): vigorous motion widens the prior, so that
-        only what survives it informs tilt and D (0: fixed prior);
+    motion_tau: s; the velocity prior's driving noise is scaled by the mean normalised spread of the
+        accelerometer's innovations about their recent mean over about this long (never below 1): vigorous
+        motion widens the prior, so that only what survives it informs tilt and D, while a persistent
+        innovation (an attitude error, one direction for seconds) does not (0: fixed prior);
     gap_ang_acc: rad/s^2, the angular acceleration that a gap in the samples hides: over a step longer than 1.5
         nominal sample intervals the held rate's rotation is uncertain by 1/2 gap_ang_acc (dt^2 - dt_nominal^2)
         (at most 0.5 rad) in every direction, so that the measurements after a dropout correct the attitude

@@ -103,7 +103,7 @@ _FIELDS = [
     ("dv", 3), ("acc_C", 9), ("acc_G", 27), ("acc_dt2", 1), ("acc_T", 1), ("acc_n", 1), ("acc_since", 1),
     ("mag_sum", 3), ("mag_n", 1), ("mag_bad", 1), ("mag_good", 3), ("gyro_sum", 3), ("rate_sum", 1), ("rest_all", 1),
     # rest detector (low-passed rate rad/s and specific force m/s^2, time steady s)
-    ("motion_scale", 1), ("rest_lp_w", 3), ("rest_lp_a", 3), ("rest_time", 1), ("rest_seeded", 1),
+    ("motion_scale", 1), ("acc_y_mean", 3), ("rest_lp_w", 3), ("rest_lp_a", 3), ("rest_time", 1), ("rest_seeded", 1),
     # magnetic reference (NED vectors, magnetometer unit) and disturbance bookkeeping (s)
     ("mag_ref", 3), ("mag_home", 3), ("mag_cand", 3), ("mag_cand_time", 1), ("mag_reject_time", 1), ("mag_disagree_time", 1),
     ("mag_disturbed", 1),
@@ -783,8 +783,19 @@ def close_interval(s, p):
         # the motion's intensity, estimated from the innovations (covariance matching): the velocity prior's
         # driving noise is scaled by the recent mean NIS per dimension, never below the prior's own
         if p[P_motion_tau] > 0.0:
+            # the velocity prior is widened by the innovations' spread about their recent mean, not by the mean: a
+            # persistent innovation (one direction for seconds) is an attitude error, and a prior widened by it
+            # would hide the error it shows.  (y - mean) of a zero-mean y has 2 / (2 - a) times y's variance.
             a = min(1.0, T / p[P_motion_tau])
-            s[O_motion_scale] += a * (min(nis / 3.0, 100.0) * max(s[O_motion_scale], 1.0) - s[O_motion_scale])
+            yy = 0.0
+            yc = 0.0
+            for i in range(3):
+                d = y[i] - s[O_acc_y_mean + i]
+                yy += y[i] * y[i]
+                yc += d * d
+                s[O_acc_y_mean + i] += a * (y[i] - s[O_acc_y_mean + i])
+            nis_c = nis * yc / yy * (2.0 - a) / 2.0 if yy > 0.0 else nis
+            s[O_motion_scale] += a * (min(nis_c / 3.0, 100.0) * max(s[O_motion_scale], 1.0) - s[O_motion_scale])
         for i in range(3):
             s[O_last_acc_y + i] = y[i]
         s[O_last_acc_nis] = nis

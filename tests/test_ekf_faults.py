@@ -144,9 +144,9 @@ SCENARIOS = {"clean": lambda f: f, "spikes": _spikes, "gyro_spikes": _gyro_spike
              "heading_jump": _heading_jump, "shaking": _shaking, "taps": _taps}
 
 #: bounds the filter meets (deg; dD: max |D - D_true| at the end); measured before/during/after/incl_after/dD:
-#: clean .42/.40/.59/.57/.0011, spikes .42/1.47/1.47/.80/.0035, gyro_spikes .42/25.2/24.9/8.9/.040,
-#: stuck_axis .42/180/65.2/61.8/.126, dropped .42/7.35/.59/.59/.0010, the three magnetic .42/.45/.59/.57/.0011,
-#: heading_jump .42/59.8/.76/.61/.0015, shaking .42/1.78/.86/.85/.0073, taps .42/1.87/1.93/1.66/.0074
+#: clean .42/.40/.59/.57/.0011, spikes .42/1.46/1.47/.80/.0035, gyro_spikes .42/24.8/13.9/4.9/.050,
+#: stuck_axis .42/180/41.7/34.9/.138, dropped .42/7.35/.59/.59/.0010, the three magnetic .42/.45/.59/.57/.0011,
+#: heading_jump .42/59.8/.76/.61/.0015, shaking .42/1.64/.91/.87/.0076, taps .42/1.72/1.20/.70/.0036
 _MAGNETIC = dict(before=1.0, during=1.0, after=1.0, incl_after=0.8, dD=0.005)
 GUARDS = {
     "clean": dict(before=1.0, during=1.0, after=1.0, incl_after=0.8, dD=0.005),
@@ -165,9 +165,12 @@ TARGET_MARGIN = 0.3
 TARGET_D_SIGMA = 3.0
 NOT_MET = {
     "spikes": "15 s after: 1.47 deg against 0.89 (the 200 uT spikes enter the intervals' mean field)",
-    "gyro_spikes": "15 s after: 24.9 deg (inclination 8.9); D ends 4.0 % off (12.6 sigma of its start)",
-    "stuck_axis": "15 s after: 65 deg (inclination 62): the tilt does not come back within 50 s; D 12.6 % off",
-    "taps": "15 s after: 1.93 deg against 0.89 (inclination 1.66)",
+    "gyro_spikes": "15 s after: 13.9 deg (inclination 4.9); D ends 5.0 % off (15.7 sigma of its start)",
+    "stuck_axis": "15 s after: 42 deg (inclination 35): the tilt comes back at about 2 deg/s; D 13.8 % off",
+    "taps": "15 s after: 1.20 deg against 0.89 (inclination 0.70): the one-signed shocks' mean is taken as the "
+            "accelerometer's bias",
+    "shaking": "15 s after: 0.91 deg against 0.89 (inclination 0.87; 0.86 before the velocity prior was widened "
+               "by the innovations' spread only, 1.78 deg during the shaking then, 1.64 now)",
 }
 
 
