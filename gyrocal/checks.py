@@ -318,6 +318,52 @@ def accelerometer_norm_error(log: ImuLog, gravity=9.80665, rest_s=0.0):
     return float(np.median(np.linalg.norm(acc[fin], axis=1)) / gravity - 1.0), "median"
 
 
+def thrust_borne_ratio(t, omega, acc, block_s=1.0, min_tilt_deg=10.0):
+    """How far the specific force's direction follows the gyro's tilting, for telling a thrust-borne vehicle (a
+    multicopter, an aircraft in coordinated flight: the specific force stays along the body) from a hand-held
+    or resting sensor (it reads gravity, which turns in the body as the body tilts).
+
+    Over blocks of ``block_s`` s: the direction ``u0`` of the mean specific force at the block's start, the
+    rotation vector of the gyro over the block (``omega`` rad/s, body frame; small-angle sum), the angle by
+    which a world-fixed ``u0`` would have turned in the body ("predicted") and the angle the specific force's
+    direction really turned.  Returns (median of real / predicted over the blocks predicted to tilt by more
+    than ``min_tilt_deg`` deg, number of such blocks); (nan, n) with fewer than 5.  Measured: BROAD's 11
+    hand-held trials 0.76-3.0 (linear acceleration raises it), x-io's hand-held log 0.96, simulated hand-held
+    flights 0.98-1.01, simulated multicopter flights 0.01."""
+    t = np.asarray(t, dtype=float)
+    n = len(t)
+    if n < 4:
+        return float("nan"), 0
+    rate = 1.0 / float(np.median(np.diff(t)))
+    w = max(int(round(block_s * rate)), 4)
+    nb = n // w
+    if nb < 5:
+        return float("nan"), 0
+    cut = nb * w
+    om = np.asarray(omega, dtype=float)[:cut].reshape(nb, w, 3)
+    ac = np.asarray(acc, dtype=float)[:cut].reshape(nb, w, 3)
+    dt = np.diff(t[:cut + 1])[:cut].reshape(nb, w) if cut < n else np.r_[np.diff(t), 0.0].reshape(nb, w)
+    k = max(2, w // 10)
+    ok = np.all(np.isfinite(om), axis=(1, 2)) & np.all(np.isfinite(ac), axis=(1, 2))
+    u0, u1 = ac[:, :k].mean(axis=1), ac[:, -k:].mean(axis=1)
+    n0, n1 = np.linalg.norm(u0, axis=1), np.linalg.norm(u1, axis=1)
+    ok &= (n0 > 0) & (n1 > 0)
+    u0 = u0 / np.where(ok, n0, 1.0)[:, None]
+    u1 = u1 / np.where(ok, n1, 1.0)[:, None]
+    # the rotation between the two averaging windows' centres
+    sl = slice(k // 2, w - k // 2)
+    phi = np.sum(np.where(np.isfinite(om[:, sl]), om[:, sl], 0.0) * dt[:, sl, None], axis=1)
+    from initcal import quaternion as qt
+
+    pred = qt.rotate_inverse(qt.from_rotvec(phi), u0)
+    p_ang = np.arccos(np.clip(np.sum(pred * u0, axis=1), -1.0, 1.0))
+    a_ang = np.arccos(np.clip(np.sum(u1 * u0, axis=1), -1.0, 1.0))
+    sel = ok & (p_ang > np.radians(min_tilt_deg))
+    if sel.sum() < 5:
+        return float("nan"), int(sel.sum())
+    return float(np.median(a_ang[sel] / p_ang[sel])), int(sel.sum())
+
+
 def check_calibration_log(log: ImuLog, gyro_unit="rad/s"):
     """All checks of this module, in order (saturation first: a clipped log can also look mis-scaled)."""
     check_saturation(log)

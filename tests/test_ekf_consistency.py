@@ -134,11 +134,12 @@ def test_D_error_falls_on_a_10_min_drone_flight():
     assert c["D_start"] / c["D_final"] >= 3.0
 
 
-@pytest.mark.xfail(strict=True, reason="BUG-like: with the default (hand-held) profile, as `gyrocal refine` runs "
-                                       "without --profile, a multicopter flight drives D 8-20x further from the truth "
-                                       "than its start (max |D - D_true| 0.06-0.26 after 3 min, NEES 600-5800): the "
-                                       "rest detector fires during steady flight (a cruise looks like a rest) and the "
-                                       "zero-velocity update, ungated, moves D through its correlation with v")
+@pytest.mark.xfail(strict=True, reason="with the hand-held profile (NoiseConfig()'s; `gyrocal refine --profile auto` "
+                                       "takes such a log for a vehicle's, tests/test_refine_misfit.py), a "
+                                       "multicopter flight drives D 8-20x further from the truth "
+                                       "than its start (ratio 0.13-0.21 after 3 min): the hand-held velocity prior "
+                                       "reads the vehicle's speed as tilt, through which D moves (gating the "
+                                       "zero-velocity update by chi-square did not change it)")
 def test_default_profile_on_a_drone_flight_does_not_diverge():
     trials = [flight_trial(2000 + s, duration=180.0, motion="drone") for s in range(4)]
     assert _ratios(trials).min() > 1.0

@@ -7,7 +7,8 @@ covariance = the final 12x12 block of the estimator that wrote it); ATT.csv has 
 (body->NED, scalar first, t in s).
 
 Defaults are the estimator's own (:class:`estimator.NoiseConfig`, the "handheld" profile, or "vehicle" for a
-PX4 ULog, a flight controller's log; ``--profile`` picks another), the same for every user and every bench
+PX4 ULog, a flight controller's log, or a log whose specific force stays along the body while the gyro tilts it,
+:func:`gyrocal.checks.thrust_borne_ratio`; ``--profile`` picks another), the same for every user and every bench
 script.  Without ``--init`` the start is D = I (or
 ``--nominal-scale`` times I for a counts log) with the MEMS factory prior of
 :func:`estimator.factory_prior`, and the bias is the mean gyro over the rest the log starts with, if it has
@@ -41,7 +42,8 @@ def add_arguments(p):
     p.add_argument("--profile", default="auto", choices=["auto", "handheld", "vehicle", "bench"],
                    help="motion model: handheld (velocity within ~0.5 m/s), vehicle (several m/s held for "
                         "seconds) or bench (a calibration session on a table); auto (default): vehicle for a PX4 "
-                        "ULog (a flight controller's log), handheld otherwise; see estimator.NoiseConfig")
+                        "ULog (a flight controller's log) or a thrust-borne log (the specific force stays along "
+                        "the body while the gyro tilts it), handheld otherwise; see estimator.NoiseConfig")
     p.add_argument("--nominal-scale", type=float, default=None, metavar="COUNTS_PER_RAD_S",
                    help="for a gyro in counts without --init: its datasheet output per rad/s (the start is "
                         "this times I, with the datasheet prior of estimator.config.NOMINAL_SCALE_STD)")
@@ -147,11 +149,7 @@ def run(args):
         raise UnobservableError(f"{args.log}: no accelerometer data: nothing constrains the attitude or the "
                                 f"calibration", parameters=[], reasons=["no accelerometer data"])
     unit = log.units.get("gyro", "rad/s")
-    profile = args.profile
-    if profile == "auto":
-        profile = "vehicle" if log.meta.get("format") == "ulog" else "handheld"
-        if log.meta.get("format") == "ulog" and not args.quiet:
-            print("profile: vehicle (a PX4 ULog; --profile handheld if it was carried by hand)")
+    profile, evidence = _auto_profile(args, log, init)
     noise, rest = noise_from_rest(log, base=PROFILES[profile]())
     changes = {k: getattr(args, k) for k in ("gyro_noise", "bias_rw", "matrix_rw", "acc_noise", "mag_noise",
                                              "vel_std", "vel_tau") if getattr(args, k) is not None}
@@ -197,6 +195,7 @@ def run(args):
     cal.diagnostics.update({
         "std_ratio_to_start": shrink.tolist(),
         "profile": profile,
+        "profile_evidence": evidence,
         "noise": {k: v for k, v in dataclasses.asdict(noise).items() if isinstance(v, (int, float))},
         "rest_at_start_s": rest.get("rest_s", 0.0),
         "acc_updates_downweighted": counts["acc_downweighted"],
@@ -275,6 +274,48 @@ def run(args):
         marks.append((time.perf_counter(), time.process_time()))  # report
         _print_timings(marks)
     return 0
+
+
+#: thrust_borne_ratio below which ``--profile auto`` takes a log for a thrust-borne vehicle's, over at least
+#: _THRUST_BLOCKS tilting blocks: measured 0.76-3.0 on BROAD's 11 hand-held trials, 0.96 on x-io's hand-held
+#: log, 0.97-1.01 on simulated hand-held flights, 0.01 on simulated multicopter flights (a real one's rotor drag
+#: tilts its specific force a little); a hand-held log taken for a vehicle's would be the costlier mistake
+_THRUST_RATIO, _THRUST_BLOCKS = 0.3, 10
+
+
+def _auto_profile(args, log, init):
+    """(profile, evidence) for ``--profile``: the given one, or for ``auto`` vehicle for a PX4 ULog or a log whose
+    specific force does not follow the gyro's tilting (:func:`gyrocal.checks.thrust_borne_ratio`, the gyro through
+    ``--init``'s calibration or ``--nominal-scale`` for a counts log), handheld otherwise; said on stdout when it
+    is vehicle."""
+    import numpy as np
+
+    from ..checks import thrust_borne_ratio
+
+    if args.profile != "auto":
+        return args.profile, {"given": True}
+    if log.meta.get("format") == "ulog":
+        if not args.quiet:
+            print("profile: vehicle (a PX4 ULog; --profile handheld if it was carried by hand)")
+        return "vehicle", {"format": "ulog"}
+    omega = None
+    if init is not None:
+        omega = (log.gyro - init.bias) @ np.linalg.inv(init.matrix).T
+    elif log.units.get("gyro", "rad/s") == "rad/s":
+        omega = log.gyro
+    elif args.nominal_scale:
+        omega = (log.gyro - np.nanmedian(log.gyro, axis=0)) / args.nominal_scale
+    if omega is None:
+        return "handheld", {"thrust_ratio": None}
+    ratio, blocks = thrust_borne_ratio(log.t, omega, log.acc)
+    evidence = {"thrust_ratio": ratio if np.isfinite(ratio) else None, "tilting_blocks": blocks}
+    if np.isfinite(ratio) and ratio < _THRUST_RATIO and blocks >= _THRUST_BLOCKS:
+        if not args.quiet:
+            print(f"profile: vehicle (the specific force turned {ratio:.2f} times as far as the gyro tilted the "
+                  f"body, median over {blocks} 1-s blocks: a thrust-borne vehicle; --profile handheld if it was "
+                  f"carried by hand)")
+        return "vehicle", evidence
+    return "handheld", evidence
 
 
 def _accelerometer_calibration(args):
