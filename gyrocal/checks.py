@@ -14,6 +14,8 @@ answer, so ``gyrocal calibrate`` runs these before it segments the log and raise
   direction turns, is almost surely in deg/s (and the other way round).
 * :func:`accelerometer_norm_error`: how far the accelerometer's |f| is from gravity (``gyrocal refine`` warns
   when a log refined without an accelerometer calibration is further off than its model allows).
+* :func:`thrust_borne_ratio`: whether the specific force follows the gyro's tilting (gravity: a hand-held or
+  resting sensor) or stays along the body (thrust: ``gyrocal refine --profile auto`` takes the vehicle profile).
 
 Units: gyro as stored in the :class:`ImuLog` (rad/s after a reader's unit conversion, or raw counts);
 accelerometer m/s^2 (only its direction is used); time in s.
