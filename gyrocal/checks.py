@@ -346,10 +346,14 @@ def thrust_borne_ratio(t, omega, acc, block_s=1.0, min_tilt_deg=10.0):
     ac = np.asarray(acc, dtype=float)[:cut].reshape(nb, w, 3)
     dt = np.diff(t[:cut + 1])[:cut].reshape(nb, w) if cut < n else np.r_[np.diff(t), 0.0].reshape(nb, w)
     k = max(2, w // 10)
-    ok = np.all(np.isfinite(om), axis=(1, 2)) & np.all(np.isfinite(ac), axis=(1, 2))
-    u0, u1 = ac[:, :k].mean(axis=1), ac[:, -k:].mean(axis=1)
+    # an accelerometer slower than the gyro leaves NaN rows: the ends' means are over the finite samples
+    fin = np.all(np.isfinite(ac), axis=2)
+    acz = np.where(fin[..., None], ac, 0.0)
+    c0, c1 = fin[:, :k].sum(axis=1), fin[:, -k:].sum(axis=1)
+    u0 = acz[:, :k].sum(axis=1) / np.maximum(c0, 1)[:, None]
+    u1 = acz[:, -k:].sum(axis=1) / np.maximum(c1, 1)[:, None]
     n0, n1 = np.linalg.norm(u0, axis=1), np.linalg.norm(u1, axis=1)
-    ok &= (n0 > 0) & (n1 > 0)
+    ok = np.all(np.isfinite(om), axis=(1, 2)) & (c0 > 0) & (c1 > 0) & (n0 > 0) & (n1 > 0)
     u0 = u0 / np.where(ok, n0, 1.0)[:, None]
     u1 = u1 / np.where(ok, n1, 1.0)[:, None]
     # the rotation between the two averaging windows' centres

@@ -46,3 +46,21 @@ def test_auto_profile_tells_a_thrust_borne_log_from_a_hand_held_one(tmp_path, ca
     assert d["profile"] == "vehicle" and d["profile_evidence"]["thrust_ratio"] < 0.1
     assert d["profile_evidence"]["tilting_blocks"] >= 10
     assert h["profile"] == "handheld" and 0.7 < h["profile_evidence"]["thrust_ratio"] < 1.5
+
+
+def test_thrust_ratio_with_a_slower_accelerometer_and_without_tilting():
+    """The ratio behind ``--profile auto`` with three accelerometer rows in four missing (a slower accelerometer on
+    the gyro's time line) is the same physics; a hover (nothing tilts by 10 deg in a second) cannot say: nan."""
+    from gyrocal.checks import thrust_borne_ratio
+    from sim.flight import FlightConfig
+    from sim.motion import HandheldConfig
+
+    for cfg, lo, hi in ((DroneConfig(duration=120.0), 0.0, 0.1), (HandheldConfig(duration=120.0), 0.7, 1.5)):
+        log = simulate_flight(cfg, rng=1)
+        acc = log.acc.copy()
+        acc[np.arange(len(acc)) % 4 != 0] = np.nan
+        ratio, blocks = thrust_borne_ratio(log.t, log.gyro, acc)
+        assert lo < ratio < hi and blocks >= 10, (cfg, ratio, blocks)
+    hover = simulate_flight(FlightConfig(duration=60.0, kind="hover", lin_acc=0.0), rng=3)
+    ratio, blocks = thrust_borne_ratio(hover.t, hover.gyro, hover.acc)
+    assert np.isnan(ratio) and blocks < 5
