@@ -17,22 +17,29 @@
 # # 4. The batch smoother as the reference, and a real PX4 log
 #
 # The EKF uses each measurement once, in order. Offline, the whole log can be used at once: the batch
-# smoother (`estimator.smoother.smooth`) finds the maximum a posteriori attitude trajectory and constant
-# calibration $\theta = (D, b)$. The attitude is represented at *knots* $q_k$ every 0.1 s; between knots the
-# gyro is preintegrated through the current calibration, $\Delta q_k(\theta)$, with its Jacobian in $\theta$.
-# The cost (CasADi, solved by IPOPT, relinearised a few times) is
+# smoother (`estimator.smoother.smooth`) finds the maximum a posteriori attitude and velocity trajectory, the
+# constant calibration $\theta = (D, b)$ and the accelerometer's bias $b_a$, with the EKF's own model. The
+# attitude $q_k$ and the world-frame (NED) velocity $v_k$ live at *knots* every 0.1 s; between knots the gyro is
+# preintegrated through the current calibration, $\Delta q_k(\theta)$, and the accelerometer into a velocity
+# increment $F_k(\theta, b_a)$ in the knot's body frame, both with their Jacobians. The cost (CasADi, solved by
+# IPOPT with exact Hessians, relinearised until it settles) is
 #
-# $$\min_{q_{0..K},\,\theta}\ \|\theta - \theta_0\|^2_{P_0^{-1}}
+# $$\min\ \|\theta - \theta_0\|^2_{P_0^{-1}} + \|b_a\|^2_{\sigma_{ba}^{-2}}
 #   + \sum_k \big\| \mathrm{Log}\big(\Delta q_k(\theta)^{-1} \otimes q_k^{-1}\otimes q_{k+1}\big)\big\|^2_{\Sigma_g^{-1}}
-#   + \sum_k \rho\big(\| \bar a_k - R(q_k)^\top (0, 0, -g) \|^2_{\Sigma_a^{-1}}\big)
-#   + \sum_k \rho\big(\| \bar m_k - R(q_k)^\top m_{ned} \|^2_{\Sigma_m^{-1}}\big),$$
+#   + \sum_k \big\| v_{k+1} - v_k - R(q_k) F_k(\theta, b_a) - g_{ned} T_k \big\|^2_{\Sigma_a^{-1}}
+#   + \sum_k \rho\big(\| v_{k+1} - e^{-T_k/\tau} v_k \|^2_{\Sigma_v^{-1}}\big)
+#   + \sum_k \rho\big(\psi_k^2 / \sigma_\psi^2\big),$$
 #
-# with the prior $(\theta_0, P_0)$, the gyro residual whitened in the gyro's output unit (the noise is white
-# there, so the rate error $D^{-1}n$ is whitened by $D$), $\bar a_k$, $\bar m_k$ the gated samples of the knot's
-# window averaged in its body frame, and a robust (Cauchy) loss $\rho$ on the
-# accelerometer and magnetometer residuals so that acceleration bursts lose their influence (then a
-# χ²-gated least-squares refit). The covariance of $\theta$ is the inverse Gauss–Newton Hessian at the
-# optimum. Being a batch solution it is the reference the EKF is compared with.
+# with the prior $(\theta_0, P_0)$; the gyro residual whitened in the gyro's output unit (the noise is white
+# there, so the rate error $D^{-1}n$ is whitened by $D$); the accelerometer as the velocity's increment and the
+# velocity under the EKF's bounded (Ornstein–Uhlenbeck) prior of std `vel_std` and time `vel_tau`, so a hand's
+# acceleration is motion and only a tilt error that persists is corrected; and the magnetometer as the heading
+# error $\psi_k$ of the knot window's mean field (heading only: a disturbed field never tilts the attitude).
+# Rests add zero rate and zero velocity. A robust (Cauchy) loss $\rho$ lets motion the prior does not allow and
+# disturbed fields lose their influence; then a χ²-gated least-squares refit, with the velocity prior widened
+# where the motion is vigorous, as the EKF widens it. The covariance of $\theta$ is that of the refit's
+# optimum (the Gauss–Newton Hessian, marginalised, with the accelerometer's scale error as a consider term).
+# Being a batch solution it is the reference the EKF is compared with.
 
 # %%
 import os
@@ -111,10 +118,11 @@ print(f"robust weights of the accelerometer knots: {np.mean(acc_w < 0.5) * 100:.
 # (`vehicle_attitude`) is a point of comparison, not a reference. `gyrocal refine LOG --smoother` does the
 # same steps from the command line.
 #
-# The EKF runs with its defaults (`NoiseConfig()`, the hand-held profile, the factory prior on $D$), as
-# `gyrocal refine` does; the magnetometer noise, which the smoother needs as a number, is 1 % of the field's
-# median norm (the EKF's own default). The accelerometer's magnitude at rest is about 9.94 m/s², 1.3 % above
-# $g$: the filter's `acc_bias` (0.1 m/s² per interval) is the allowance for such an accelerometer calibration.
+# The EKF runs with `NoiseConfig()` (the hand-held profile; for a ULog `gyrocal refine` takes the vehicle
+# profile, and `--profile handheld` gives this one) and the factory prior on $D$; the magnetometer noise, which
+# the smoother needs as a number, is 1 % of the field's median norm (the EKF's own default). The accelerometer's
+# magnitude at rest is about 9.94 m/s², 1.3 % above $g$: more than the 0.3 % scale error the model allows
+# (`acc_matrix_std`), so $D$ learnt against it would be no better than that.
 
 # %%
 import dataclasses
