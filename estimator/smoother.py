@@ -237,12 +237,14 @@ class WindowSolution:
 @dataclass
 class _Grid:
     """Knots and bias segments of a window: ``seg`` (K-1,) the segment of each knot interval, ``seg_t`` (S,)
-    their mid times."""
+    their mid times; ``gap_var`` (K-1,) rad^2, the variance of the rotation that the gaps in the samples of each
+    knot interval hide (:func:`estimator.core.gap_rotation_std`, the EKF's)."""
 
     knots: np.ndarray
     step: int
     seg: np.ndarray
     seg_t: np.ndarray
+    gap_var: np.ndarray
 
     @property
     def K(self):
@@ -253,14 +255,20 @@ class _Grid:
         return len(self.seg_t)
 
     @classmethod
-    def of(cls, t, knots, step, bias_rw, bias_segment):
+    def of(cls, t, knots, step, bias_rw, bias_segment, gap_ang_acc):
         K = len(knots)
         S = max(1, int(round((t[knots[-1]] - t[knots[0]]) / bias_segment))) if bias_rw > 0 else 1
         per = int(np.ceil((K - 1) / S))
         seg = np.minimum(np.arange(K - 1) // per, S - 1)
         S = int(seg.max()) + 1
         mid = 0.5 * (t[knots[:-1]] + t[knots[1:]])
-        return cls(knots, step, seg, np.array([mid[seg == j].mean() for j in range(S)]))
+        step_dt = np.diff(t)
+        dn = float(np.median(step_dt))
+        gaps = np.flatnonzero(step_dt > 1.5 * dn)
+        gap_var = np.zeros(K - 1)
+        np.add.at(gap_var, np.minimum(np.searchsorted(knots, gaps, side="right") - 1, K - 2),
+                  [gap_rotation_std(float(step_dt[j]), dn, gap_ang_acc) ** 2 for j in gaps])
+        return cls(knots, step, seg, np.array([mid[seg == j].mean() for j in range(S)]), gap_var)
 
 
 @dataclass
@@ -365,13 +373,8 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
     A = qt.multiply(qt.conjugate(lin.qbar[:-1]), lin.qbar[1:])
     A = np.where((np.sum(A * pre.dq, axis=1) < 0)[:, None], -A, A)
     # a gap in the samples hides a rotation (the EKF's NoiseConfig.gap_ang_acc), in the output unit through D
-    gap_var = np.zeros(K - 1)
-    step_dt = np.diff(t)
-    for j in np.flatnonzero(step_dt > 1.5 / log.rate):
-        k = min(int(np.searchsorted(knots, j, side="right")) - 1, K - 2)
-        gap_var[k] += gap_rotation_std(float(step_dt[j]), 1.0 / log.rate, cfg.gap_ang_acc) ** 2
     scale = float(np.mean(np.abs(np.diag(D))))
-    w_gyro = 1.0 / np.sqrt(cfg.gyro_noise**2 * dts + scale**2 * gap_var)
+    w_gyro = 1.0 / np.sqrt(cfg.gyro_noise**2 * dts + scale**2 * grid.gap_var)
     gyro = np.hstack([A, qt.conjugate(pre.dq), pre.jac.reshape(-1, 36), np.broadcast_to(lin.D, (K - 1, 9)),
                       w_gyro[:, None]])
     # motion: the accelerometer's velocity increment and the Ornstein-Uhlenbeck velocity prior (the EKF's)
@@ -453,7 +456,7 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
         raise ValueError(f"mag_mode must be one of {', '.join(MAG_MODES)}, not {opts.mag_mode!r}")
     if cfg.smoother_acc_bias not in ("estimate", "consider"):
         raise ValueError(f"unknown smoother_acc_bias {cfg.smoother_acc_bias!r}; use 'estimate' or 'consider'")
-    grid = _Grid.of(t, win.knots, win.step, cfg.bias_rw, opts.bias_segment)
+    grid = _Grid.of(t, win.knots, win.step, cfg.bias_rw, opts.bias_segment, cfg.gap_ang_acc)
     prior = win.prior
     theta = np.asarray(win.theta_lin, float)
     qbar = qt.normalize(win.knot_quat)
@@ -559,9 +562,11 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
             s_o = np.sum(ro**2, axis=1)
             inl_o = np.where(s_o > gate_o, np.sqrt(gate_o / np.maximum(s_o, 1e-300)), 1.0)
             if cfg.motion_tau > 0:
-                # the EKF's widening of the velocity prior in vigorous motion (NoiseConfig.motion_tau): the mean
-                # normalised residual over about motion_tau (never below 1) scales the prior's variance; without
-                # it the accelerometer's bias, estimated, took up fast translation (BROAD 15: 8 sigma)
+                # the velocity prior widened in vigorous motion, as the EKF widens it (NoiseConfig.motion_tau): the
+                # mean normalised residual over about motion_tau (never below 1) scales the prior's variance (the
+                # EKF takes the innovations' spread about their mean: at the smoother's optimum a persistent
+                # attitude error is fitted, not left in the residuals); without it the accelerometer's bias,
+                # estimated, took up fast translation (BROAD 15: 8 sigma)
                 n_w = max(1, int(round(cfg.motion_tau / np.median(np.diff(t[grid.knots])))))
                 sm_ = np.convolve(s_o / 3.0, np.ones(n_w) / n_w, mode="same")
                 inl_o = np.minimum(inl_o, 1.0 / np.sqrt(np.clip(sm_, 1.0, 100.0)))

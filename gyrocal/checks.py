@@ -26,6 +26,7 @@ import os
 
 import numpy as np
 
+from initcal import quaternion as qt
 from initcal.errors import InputError
 from initcal.imulog import ImuLog
 from initcal.segmentation import detect_rest
@@ -344,7 +345,7 @@ def thrust_borne_ratio(t, omega, acc, block_s=1.0, min_tilt_deg=10.0):
     cut = nb * w
     om = np.asarray(omega, dtype=float)[:cut].reshape(nb, w, 3)
     ac = np.asarray(acc, dtype=float)[:cut].reshape(nb, w, 3)
-    dt = np.diff(t[:cut + 1])[:cut].reshape(nb, w) if cut < n else np.r_[np.diff(t), 0.0].reshape(nb, w)
+    dt = np.r_[np.diff(t), 0.0][:cut].reshape(nb, w)  # each sample's step to the next
     k = max(2, w // 10)
     # an accelerometer slower than the gyro leaves NaN rows: the ends' means are over the finite samples
     fin = np.all(np.isfinite(ac), axis=2)
@@ -359,8 +360,6 @@ def thrust_borne_ratio(t, omega, acc, block_s=1.0, min_tilt_deg=10.0):
     # the rotation between the two averaging windows' centres
     sl = slice(k // 2, w - k // 2)
     phi = np.sum(np.where(np.isfinite(om[:, sl]), om[:, sl], 0.0) * dt[:, sl, None], axis=1)
-    from initcal import quaternion as qt
-
     pred = qt.rotate_inverse(qt.from_rotvec(phi), u0)
     p_ang = np.arccos(np.clip(np.sum(pred * u0, axis=1), -1.0, 1.0))
     a_ang = np.arccos(np.clip(np.sum(u1 * u0, axis=1), -1.0, 1.0))

@@ -300,7 +300,7 @@ def _auto_profile(args, log, init):
         return "vehicle", {"format": "ulog"}
     omega = None
     if init is not None:
-        omega = (log.gyro - init.bias) @ np.linalg.inv(init.matrix).T
+        omega = init.correct(log.gyro)
     elif log.units.get("gyro", "rad/s") == "rad/s":
         omega = log.gyro
     elif args.nominal_scale:
