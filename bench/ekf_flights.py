@@ -16,6 +16,10 @@ written as START.json, and the profile of the motion (``handheld``; ``vehicle`` 
 
     gyrocal refine flight.csv --init START.json --profile P --out CAL2.json --attitude-out ATT.csv [--smoother]
 
+``--gnss HZ`` adds a GNSS velocity aid (:func:`sim.flight.gnss_velocity`: white 0.05 m/s and a 0.03 m/s error
+correlated over 1 s per axis; the CSV's ``vn,ve,vd``), ``--declination known`` gives the command the field's
+declination (``--declination 4.1``; default: estimated by the filter).
+
 ``--start-std 0`` runs without ``--init`` (the command's factory prior, 0.5 %: then the truth lies 2-4 sigma
 outside the prior, and the NEES says so).
 
@@ -92,18 +96,20 @@ def score(run, log, d0):
 
 def run_flight(job):
     """(kind, index, seed, minutes, with_smoother, extra_args, start_std) -> dict with the flight's results."""
-    kind, i, seed, minutes, with_smoother, extra, start_std, acc_bias, acc_scale, motion = job
+    kind, i, seed, minutes, with_smoother, extra, start_std, acc_bias, acc_scale, motion, gnss, known_dec = job
     rng = np.random.default_rng([seed, list(KINDS).index(kind), i])
     truth = offset_calibration(rng)
     fields = {f.name for f in dataclasses.fields(KINDS[kind])}
     config = KINDS[kind](duration=60.0 * minutes, **{k: v for k, v in motion.items() if k in fields})
-    log = simulate_flight(config, truth=truth, rng=rng, acc_bias=acc_bias, acc_scale=acc_scale)
+    log = simulate_flight(config, truth=truth, rng=rng, acc_bias=acc_bias, acc_scale=acc_scale, gnss_rate=gnss)
     d0 = float(np.linalg.norm(np.eye(3) - truth.matrix))
     out = {"kind": kind, "i": i, "d0": d0}
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "flight.csv")
         write_log_csv(path, log)
         extra = ["--profile", PROFILES[kind], *extra]
+        if gnss > 0 and known_dec:
+            extra += ["--declination", f"{np.degrees(np.arctan2(FIELD_NED[1], FIELD_NED[0])):.3f}"]
         if start_std > 0:
             start = GyroCalibration(np.eye(3), np.zeros(3), np.diag([start_std**2] * 9 + [0.01**2] * 3), method="start")
             init = os.path.join(tmp, "START.json")
@@ -171,6 +177,10 @@ def main(argv=None):
                     help="override a field of the motion's config (HandheldConfig or DroneConfig), e.g. acc_rms=1.1")
     ap.add_argument("--start-std", type=float, default=0.015,
                     help="1-sigma of the start's D entries given with --init (default 0.015; 0: no --init)")
+    ap.add_argument("--gnss", type=float, default=0.0, metavar="HZ",
+                    help="rate of a simulated GNSS velocity aid, Hz (default 0: none)")
+    ap.add_argument("--declination", choices=["estimated", "known"], default="estimated",
+                    help="with --gnss: give the command the field's declination (known) or not (default)")
     add_common_options(ap, os.path.join(HERE, "results", "ekf_flights.txt"))
     a = ap.parse_args(argv)
     kinds = a.kinds.split(",")
@@ -180,13 +190,15 @@ def main(argv=None):
         key, _, value = item.partition("=")
         motion[key] = float(value)
     jobs = [(k, i, a.seed, a.minutes, i < n_smooth, list(a.extra_args or []), a.start_std, a.acc_bias, a.acc_scale,
-             motion)
+             motion, a.gnss, a.declination == "known")
             for k in kinds for i in range(a.flights)]
     extra = " " + " ".join(a.extra_args) if a.extra_args else ""
     lines = [f"Simulated flights, {code_version()}: {a.flights} x {a.minutes:g} min of each of {', '.join(kinds)}, "
              f"100 Hz, magnetometer on, true D 1-2 % off I per entry, accelerometer bias N(0, {a.acc_bias:g}^2) "
              f"m/s^2 per axis and scale/misalignment N(0, {a.acc_scale:g}^2) per entry, motion "
-             f"{motion or 'default'}, seed {a.seed}; `gyrocal refine flight.csv "
+             f"{motion or 'default'}, seed {a.seed}"
+             + (f", GNSS velocity at {a.gnss:g} Hz (declination {a.declination})" if a.gnss > 0 else "") +
+             f"; `gyrocal refine flight.csv "
              f"--out CAL2.json --attitude-out ATT.csv{extra}` (EKF) and with --smoother on the first {n_smooth} "
              f"of each kind; start D = I, b = 0 with sigma {a.start_std:g} per entry of D via --init "
              f"(0: the command's default prior); --profile handheld / vehicle (drone).",

@@ -50,6 +50,16 @@ class NoiseConfig:
     vel_std: stationary std of each world-frame velocity component, m/s (the Ornstein-Uhlenbeck prior that
         ties the tilt to gravity: linear acceleration is the derivative of a velocity this large);
     vel_tau: correlation time of the velocity, s;
+    vel_aid_std: 1-sigma of a velocity aid's sample (GNSS velocity, NED), m/s, for the logs that carry one
+        (``ImuLog.vel``; CSV columns ``vn,ve,vd``): at most one sample per update interval (EKF) or knot (smoother)
+        is used, because a receiver's velocity errors are correlated over a fraction of a second; 0.1 is twice the
+        typical speed accuracy of current u-blox receivers (0.05 m/s), a margin for that correlation and for
+        multipath;
+    declination_std: rad, 1-sigma of the magnetic declination, the heading of the reference field in the velocity
+        aid's true-north frame: a state, opened when the first aid sample arrives (without an aid the world
+        frame's north is the field's and the declination is not needed); 0.35 (20 deg) covers most inhabited
+        places (the World Magnetic Model's declination is within +-20 deg between 60 S and 60 N, except near
+        the magnetic poles);
     motion_tau: s; the velocity prior's driving noise is scaled by the mean normalised spread of the
         accelerometer's innovations about their recent mean over about this long (never below 1): vigorous
         motion widens the prior, so that only what survives it informs tilt and D, while a persistent
@@ -87,6 +97,8 @@ class NoiseConfig:
     acc_offset_rw: float = 1e-4
     vel_std: float = 0.5
     vel_tau: float = 0.3
+    vel_aid_std: float = 0.1
+    declination_std: float = 0.35
     motion_tau: float = 2.0
     gap_ang_acc: float = 10.0
     mag_noise: float | None = None
@@ -171,6 +183,12 @@ class EKFOptions:
         average over this time (D and b held); such a field is never accepted as a new field;
     mag_learns_matrix: let magnetometer updates change D (False: a consider update of D; the field is the
         least reliable sensor, and D is learnt from gravity and rests; b is learnt from both);
+    declination: deg, positive east, the magnetic declination at the log's place (the World Magnetic Model's, from
+        the aid's position), or None: estimated (prior ``NoiseConfig.declination_std``).  Only a log with a velocity
+        aid needs it: the aid's frame is true north, the field's heading is then the declination.  On a vehicle
+        whose tilts stay small, an unknown declination is confounded with the gyro's misalignment about its z
+        axis (a heading error and that misalignment both turn the tilt by the tilt times the angle), so D_xy -
+        D_yx is learnt only when it is given (with the model's error, :data:`DECLINATION_GIVEN_STD_DEG`);
     max_open_time: s; a hand-driven ``predict`` loop that has not closed an interval (``update``) for this
         long raises an error rather than silently stopping the corrections.
     """
@@ -199,12 +217,18 @@ class EKFOptions:
     mag_heading_th: float = 10.0
     mag_heading_reject_time: float = 10.0
     mag_bad_share: float = 0.2
+    declination: float | None = None
 
     def to_dict(self):
         d = asdict(self)
         if d["mag_ref"] is not None:
             d["mag_ref"] = [float(v) for v in d["mag_ref"]]
         return d
+
+
+#: deg, 1-sigma of a declination given (``EKFOptions.declination``): the World Magnetic Model's global error
+#: (about 0.4 deg RMS, more near iron and the poles)
+DECLINATION_GIVEN_STD_DEG = 0.5
 
 
 def config_from_dict(cls, d, what):

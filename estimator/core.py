@@ -15,7 +15,10 @@ Error state (33), the state of ``P``::
     d   (9:18)   vec(D_true - D), row-major
     db  (18:21)  b_true - b
     dba (21:24)  ba_true - ba, the accelerometer's bias, m/s^2, body frame (f_true = f - ba)
-    e   (24:33)  vec(E), the accelerometer's scale and misalignment error, row-major (it reads (I + E) f):
+    dpsi (24)    heading error of the reference field, rad, about NED down (its true heading is psi_ref + dpsi):
+                 0 with zero variance (the world frame's north is the field's) until a velocity aid arrives,
+                 whose frame is true north; then opened by ``declination_std`` (the magnetic declination)
+    e   (25:34)  vec(E), the accelerometer's scale and misalignment error, row-major (it reads (I + E) f):
                  a Schmidt consider state (prior ``acc_matrix_std``, never updated, E = 0 nominally)
 
 Per sample (raw gyro ``u``, step ``dt``; :func:`predict`)::
@@ -37,7 +40,7 @@ Per update interval of length ``T`` (:func:`close_interval`):
 * accelerometer (every interval with samples): the world-frame velocity increment it measures, through the
   nominal attitudes ``R_k``, against the velocity states::
 
-      y = F + g_ned T_a  -  (v - v_c),   F = sum_k R_k (f_k - ba) dt_k,   H = [[F]x, I3, -I3, 0, 0, C, G],
+      y = F + g_ned T_a  -  (v - v_c),   F = sum_k R_k (f_k - ba) dt_k,   H = [[F]x, I3, -I3, 0, 0, C, 0, G],
       C = sum_k R_k dt_k,   G[i, 3j + l] = sum_k R_k[i, j] (f_k - ba)[l] dt_k,
       R = (acc_noise^2 sum dt_k^2 + (acc_bias T_a)^2) I3
 
@@ -54,6 +57,14 @@ Per update interval of length ``T`` (:func:`close_interval`):
   the attitude, with a covariance that knows it.  An innovation beyond the chi-square gate ``c`` is
   down-weighted (``S <- S NIS/c``) rather than dropped, so its influence is bounded and a persistent error still
   pulls the attitude back.
+* velocity aid (GNSS, NED, m/s; :func:`aid_velocity`): the interval's last sample ``v_a`` (time ``t_a``), carried
+  to the interval's end by the accelerometer samples after it::
+
+      y = v_a + sum_{k > a} (R_k (f_k - ba) + g_ned) dt_k  -  v,   H = I3 on v,   R = vel_aid_std^2 I3
+
+  It makes the velocity, and through the accelerometer's velocity increments the tilt, observable at every
+  time (not only as far as the Ornstein-Uhlenbeck prior bounds the velocity): on a vehicle, whose specific
+  force is mostly thrust along the body, that is what lets D's roll and pitch columns be learnt.
 * rest (gyro and accelerometer steady for ``rest_min_t``): zero velocity ``y = -v`` and zero rate
   ``y = mean(u) - b`` (H = I on ``db``, R = gyro_noise^2/T + (rest_rate_std D_scale)^2).
 * magnetometer, mode heading (default): the heading of the world-frame mean field against the reference's::
@@ -90,10 +101,11 @@ except ImportError:  # pragma: no cover - numba is a dependency
             return args[0]
         return lambda f: f
 
-NX = 33  #: size of the error state
+NX = 34  #: size of the error state
 ATT, VEL, VCL, MAT, BIA, ACB, ACM = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 18), slice(18, 21),
-                                     slice(21, 24), slice(24, 33))
-N_CONSIDER = 24  #: error states from here on are consider states: never updated
+                                     slice(21, 24), slice(25, 34))
+DEC = 24  #: the reference field's heading error
+N_CONSIDER = 25  #: error states from here on are consider states: never updated
 
 #: name -> size of each field of the state vector ``s``, in order.
 _FIELDS = [
@@ -101,6 +113,7 @@ _FIELDS = [
     # the open update interval
     ("S", 36), ("S_dt", 36), ("Q_att", 9), ("T", 1), ("n", 1),
     ("dv", 3), ("acc_C", 9), ("acc_G", 27), ("acc_dt2", 1), ("acc_T", 1), ("acc_n", 1), ("acc_since", 1),
+    ("vel_aid", 3), ("vel_aid_dv", 3), ("vel_aid_pending", 1), ("dec_open", 1),
     ("mag_sum", 3), ("mag_n", 1), ("mag_bad", 1), ("mag_good", 3), ("gyro_sum", 3), ("rate_sum", 1), ("rest_all", 1),
     # rest detector (low-passed rate rad/s and specific force m/s^2, time steady s)
     ("motion_scale", 1), ("acc_y_mean", 3), ("rest_lp_w", 3), ("rest_lp_a", 3), ("rest_time", 1), ("rest_seeded", 1),
@@ -111,9 +124,10 @@ _FIELDS = [
     ("phase", 1), ("t_last", 1), ("t_last_set", 1), ("init_time", 1), ("init_acc", 3), ("init_acc_n", 1), ("init_accg", 3), ("init_accg_n", 1), ("init_mag", 3), ("init_mag_n", 1), ("init_mag_buf", 3 * 128),
     # counters
     ("n_samples", 1), ("n_intervals", 1), ("n_acc", 1), ("n_acc_downweighted", 1), ("n_mag", 1),
-    ("n_mag_rejected", 1), ("n_mag_forced", 1), ("n_rest", 1), ("n_mag_new_ref", 1),
+    ("n_mag_rejected", 1), ("n_mag_forced", 1), ("n_rest", 1), ("n_mag_new_ref", 1), ("n_vel", 1),
+    ("n_vel_downweighted", 1),
     # outcome of the last closed interval
-    ("last_acc_y", 3), ("last_acc_nis", 1), ("last_mag_y", 3), ("last_mag_nis", 1), ("last_flags", 1),
+    ("last_acc_y", 3), ("last_acc_nis", 1), ("last_mag_y", 3), ("last_mag_nis", 1), ("last_vel_nis", 1), ("last_flags", 1),
     ("last_S", 9),
 ]
 LAYOUT = {}
@@ -130,12 +144,12 @@ PARAMS = ["gyro_noise", "matrix_rw", "bias_rw", "acc_noise", "acc_bias", "vel_st
           "mag_max_rejection_time", "mag_rejection_factor", "mag_ref_tau", "rest_th_gyr", "rest_th_acc",
           "rest_min_t", "rest_tau", "rest_rate_std", "zupt_std", "init_time", "init_tilt_std",
           "init_heading_std", "max_open_time", "mag_learns_matrix", "mag_heading_th", "mag_heading_reject_time", "mag_bad_share", "motion_tau",
-          "acc_offset_rw", "gap_ang_acc", "nominal_dt"]
+          "acc_offset_rw", "gap_ang_acc", "nominal_dt", "vel_aid_std", "declination", "declination_std"]
 PI = {name: i for i, name in enumerate(PARAMS)}
 
 # flags of an update interval (``last_flags`` and the batch result's ``flags``): bit values
-F_UPDATE, F_ACC, F_ACC_DOWN, F_MAG, F_MAG_REJECTED, F_MAG_FORCED, F_REST, F_MAG_NEW_REF, F_LEVEL = (
-    1, 2, 4, 8, 16, 32, 64, 128, 256)
+F_UPDATE, F_ACC, F_ACC_DOWN, F_MAG, F_MAG_REJECTED, F_MAG_FORCED, F_REST, F_MAG_NEW_REF, F_LEVEL, F_VEL = (
+    1, 2, 4, 8, 16, 32, 64, 128, 256, 512)
 # status codes returned by the kernels
 ST_OK, ST_CLOSED, ST_NEEDS_LEVEL = 0, 1, 2
 
@@ -381,6 +395,10 @@ def accumulate(s, p, acc, has_acc, mag, has_mag, dt):
             s[O_acc_dt2] += h * h
             s[O_acc_T] += h
             s[O_acc_n] += 1.0
+            if s[O_vel_aid_pending] > 0.5:  # carry a velocity aid's sample to the interval's end
+                s[O_vel_aid_dv] += fw0 * h
+                s[O_vel_aid_dv + 1] += fw1 * h
+                s[O_vel_aid_dv + 2] += (fw2 + p[P_gravity]) * h
         s[O_acc_since] = 0.0
     s[O_rest_seeded] = 1.0
     if has_mag:
@@ -430,6 +448,12 @@ def _inject(s, dx):
     for i in range(9):
         s[O_D + i] += dx[9 + i]
     inv3(s[O_D:O_D + 9], s[O_M:O_M + 9])
+    if dx[DEC] != 0.0:  # the reference field's heading (and the first field's and the candidate's, same frame)
+        c, sn = math.cos(dx[DEC]), math.sin(dx[DEC])
+        for o in (O_mag_ref, O_mag_home, O_mag_cand):
+            x0, x1 = s[o], s[o + 1]
+            s[o] = c * x0 - sn * x1
+            s[o + 1] = sn * x0 + c * x1
     P = s[O_P:O_P + NX * NX].reshape((NX, NX))
     G = np.eye(3)
     G[0, 1] = -0.5 * dx[2]
@@ -593,6 +617,7 @@ def _mag_update(s, p, mw, n, forced, window=0.0):
     if hold:
         for i in range(18, 21):
             mask[i] = False
+        mask[DEC] = False
     factor = p[P_mag_rejection_factor] ** 2 if forced and window <= 0.0 else 1.0
     T = max(s[O_T], window, 1e-9)
     if p[P_mag_mode] == 1.0:  # heading
@@ -606,6 +631,7 @@ def _mag_update(s, p, mw, n, forced, window=0.0):
         H[0, 0] = (e1 * ref[2]) / hn
         H[0, 1] = (-e0 * ref[2]) / hn
         H[0, 2] = (e0 * ref[1] - e1 * ref[0]) / hn
+        H[0, DEC] = 1.0
         y = np.empty(1)
         y[0] = wrap_angle(math.atan2(mw[1], mw[0]) - psi_ref)
         R = np.empty((1, 1))
@@ -631,6 +657,8 @@ def _mag_update(s, p, mw, n, forced, window=0.0):
     else:  # field
         H = np.zeros((3, NX))
         _skew_into(H, 0, 0, ref[0], ref[1], ref[2], 1.0)
+        H[0, DEC] = -ref[1]
+        H[1, DEC] = ref[0]
         y = np.empty(3)
         for i in range(3):
             y[i] = mw[i] - ref[i]
@@ -727,9 +755,17 @@ def _mag_step(s, p, flags):
         s[O_n_mag_forced] += 1.0
         return flags | F_MAG_FORCED
     if s[O_mag_cand_time] >= need and not is_home:
-        # accept the new field with the heading it has now: the gyro carried the heading meanwhile
+        # accept the new field with the heading it has now: the gyro carried the heading meanwhile, so the new
+        # reference's heading error is the filter's (dpsi = eps_z, when the reference's heading is a state)
         for i in range(3):
             ref[i] = mw[i]
+        if s[O_dec_open] > 0.5:
+            Pm = s[O_P:O_P + NX * NX].reshape((NX, NX))
+            for j in range(NX):
+                Pm[DEC, j] = Pm[2, j]
+            for j in range(NX):
+                Pm[j, DEC] = Pm[j, 2]
+            Pm[DEC, DEC] = Pm[2, 2]
         s[O_mag_cand_time] = 0.0
         s[O_mag_reject_time] = 0.0
         s[O_mag_disturbed] = 0.0
@@ -776,7 +812,7 @@ def close_interval(s, p):
             for j in range(3):
                 H[i, 21 + j] = s[O_acc_C + 3 * i + j]
             for j in range(9):
-                H[i, 24 + j] = s[O_acc_G + 9 * i + j]
+                H[i, 25 + j] = s[O_acc_G + 9 * i + j]
         R = np.eye(3) * (p[P_acc_noise] ** 2 * s[O_acc_dt2] + (p[P_acc_bias] * Ta) ** 2)
         mask = np.ones(NX, dtype=np.bool_)
         nis, down = _kalman_update(s, H, y, R, mask, p[P_chi2_acc])
@@ -806,6 +842,24 @@ def close_interval(s, p):
             s[O_n_acc_downweighted] += 1.0
     else:
         s[O_last_acc_nis] = math.nan
+    s[O_last_vel_nis] = math.nan
+    if s[O_vel_aid_pending] > 0.5:
+        # a velocity aid (GNSS): its last sample of the interval, carried to the interval's end by the
+        # accelerometer (y = v_aid + dv_since - v, H = I on v)
+        H = np.zeros((3, NX))
+        y = np.empty(3)
+        for i in range(3):
+            H[i, 3 + i] = 1.0
+            y[i] = s[O_vel_aid + i] + s[O_vel_aid_dv + i] - s[O_v + i]
+        R = np.eye(3) * p[P_vel_aid_std] ** 2
+        mask = np.ones(NX, dtype=np.bool_)
+        nis, down = _kalman_update(s, H, y, R, mask, p[P_chi2_acc])
+        s[O_last_vel_nis] = nis
+        s[O_vel_aid_pending] = 0.0
+        flags |= F_VEL
+        s[O_n_vel] += 1.0
+        if down:
+            s[O_n_vel_downweighted] += 1.0
     if s[O_rest_all] > 0.5 and s[O_n] > 0:
         # at rest: zero rate (raw = b) and, unless the motion model allows steady travel, zero velocity
         zupt = p[P_zupt_std] > 0.0
@@ -867,14 +921,56 @@ def _open_interval(s):
 
 
 @njit(cache=_CACHE)
-def sample(s, p, u, acc, has_acc, mag, has_mag, dt):
-    """One sample: predict, accumulate, and close the interval when it is due.
+def aid_velocity(s, p, v0, v1, v2):
+    """A velocity aid's sample (NED, m/s) valid at the current sample's time: it replaces an earlier one of the
+    open interval (one per interval: a GNSS velocity's errors are correlated over a fraction of a second) and is
+    carried to the interval's end by the accelerometer samples that follow.  Ignored in the start-up phase."""
+    if s[O_phase] < 1.0:
+        return
+    if s[O_dec_open] < 0.5:
+        # the aid's frame is true north; the world frame so far was the reference field's (magnetic north):
+        # the attitude's heading and the reference's are both off by the declination, the same error
+        s[O_dec_open] = 1.0
+        ref = s[O_mag_ref:O_mag_ref + 3]
+        has_ref = ref[0] != 0.0 or ref[1] != 0.0 or ref[2] != 0.0
+        sd2 = p[P_declination_std] ** 2 if p[P_mag_mode] != 0.0 and has_ref else 0.0
+        dec = p[P_declination] if sd2 > 0.0 else 0.0
+        if dec != 0.0:
+            # a declination given: the world frame turns from magnetic to true north at once (attitude, velocity
+            # and the reference fields; the covariance's world-frame blocks are left as they are)
+            q = s[O_q:O_q + 4]
+            quat_mul_into(q, math.cos(0.5 * dec), 0.0, 0.0, math.sin(0.5 * dec), q[0], q[1], q[2], q[3])
+            c, sn = math.cos(dec), math.sin(dec)
+            for o in (O_mag_ref, O_mag_home, O_mag_cand, O_v, O_v_c):
+                x0, x1 = s[o], s[o + 1]
+                s[o] = c * x0 - sn * x1
+                s[o + 1] = sn * x0 + c * x1
+        if sd2 > 0.0:
+            P = s[O_P:O_P + NX * NX].reshape((NX, NX))
+            P[2, 2] += sd2
+            P[DEC, DEC] += sd2
+            P[2, DEC] += sd2
+            P[DEC, 2] += sd2
+    s[O_vel_aid] = v0
+    s[O_vel_aid + 1] = v1
+    s[O_vel_aid + 2] = v2
+    for i in range(3):
+        s[O_vel_aid_dv + i] = 0.0
+    s[O_vel_aid_pending] = 1.0
+
+
+@njit(cache=_CACHE)
+def sample(s, p, u, acc, has_acc, mag, has_mag, dt, vel, has_vel):
+    """One sample: predict, accumulate (``vel``, ``has_vel``: a velocity aid's sample, :func:`aid_velocity`),
+    and close the interval when it is due.
 
     Returns ``ST_OK``, ``ST_CLOSED`` (an update interval closed on this sample) or ``ST_NEEDS_LEVEL`` (the
     start-up window is complete: the caller levels the provisional frame, :func:`finish_startup`).
     """
     predict(s, p, u[0], u[1], u[2], dt)
     accumulate(s, p, acc, has_acc, mag, has_mag, dt)
+    if has_vel:
+        aid_velocity(s, p, vel[0], vel[1], vel[2])
     if s[O_phase] < 1.0:
         if s[O_init_time] + 0.5 * dt >= p[P_init_time] and s[O_init_acc_n] > 0:
             return ST_NEEDS_LEVEL
@@ -886,11 +982,11 @@ def sample(s, p, u, acc, has_acc, mag, has_mag, dt):
 
 
 @njit(cache=_CACHE)
-def sample_scalars(s, p, g0, g1, g2, a0, a1, a2, m0, m1, m2, has, dt):
+def sample_scalars(s, p, g0, g1, g2, a0, a1, a2, m0, m1, m2, has, dt, v0=0.0, v1=0.0, v2=0.0):
     """:func:`sample` with the readings as scalars (the per-sample API's entry: no arrays to box).
 
-    ``has``: bit 0 an accelerometer reading, bit 1 a magnetometer reading; a reading with a NaN or inf
-    component counts as absent.  Returns :func:`sample`'s status, or -1 when the gyro is not finite and -2 when
+    ``has``: bit 0 an accelerometer reading, bit 1 a magnetometer reading, bit 2 a velocity aid (NED, m/s); a
+    reading with a NaN or inf component counts as absent.  Returns :func:`sample`'s status, or -1 when the gyro is not finite and -2 when
     ``dt`` is not a positive finite number (nothing is changed then).
     """
     if not (math.isfinite(g0) and math.isfinite(g1) and math.isfinite(g2)):
@@ -905,7 +1001,10 @@ def sample_scalars(s, p, g0, g1, g2, a0, a1, a2, m0, m1, m2, has, dt):
     mag[0], mag[1], mag[2] = m0, m1, m2
     has_acc = (has & 1) != 0 and math.isfinite(a0) and math.isfinite(a1) and math.isfinite(a2)
     has_mag = (has & 2) != 0 and math.isfinite(m0) and math.isfinite(m1) and math.isfinite(m2)
-    return sample(s, p, u, acc, has_acc, mag, has_mag, dt)
+    vel = np.empty(3)
+    vel[0], vel[1], vel[2] = v0, v1, v2
+    has_vel = (has & 4) != 0 and math.isfinite(v0) and math.isfinite(v1) and math.isfinite(v2)
+    return sample(s, p, u, acc, has_acc, mag, has_mag, dt, vel, has_vel)
 
 
 @njit(cache=_CACHE)
@@ -950,8 +1049,9 @@ def finish_startup(s, p, turn, has_mag):
 
 # ---------------------------------------------------------------------------------------------- batch
 @njit(cache=_CACHE)
-def run_batch(s, p, t, gyro, acc, has_acc, mag, has_mag, start,
-              out_q, out_v, out_D, out_b, out_std, out_flags, out_acc_nis, out_mag_nis, out_acc_y, out_mag_y):
+def run_batch(s, p, t, gyro, acc, has_acc, mag, has_mag, vel, has_vel, start,
+              out_q, out_v, out_D, out_b, out_std, out_flags, out_acc_nis, out_mag_nis, out_acc_y, out_mag_y,
+              out_vel_nis):
     """Process samples ``start..`` of a log, recording per sample; returns ``(next, needs_level)``: it stops
     after the sample on which the start-up window needs leveling (``needs_level`` True), else at ``len(t)``.
 
@@ -971,7 +1071,7 @@ def run_batch(s, p, t, gyro, acc, has_acc, mag, has_mag, start,
             dt = t[0] - s[O_t_last]
         else:
             dt = t[1] - t[0] if n > 1 else 0.01
-        st = sample(s, p, gyro[k], acc[k], has_acc[k], mag[k], has_mag[k], dt)
+        st = sample(s, p, gyro[k], acc[k], has_acc[k], mag[k], has_mag[k], dt, vel[k], has_vel[k])
         s[O_t_last] = t[k]
         s[O_t_last_set] = 1.0
         flags = 0
@@ -982,6 +1082,7 @@ def run_batch(s, p, t, gyro, acc, has_acc, mag, has_mag, start,
                 std[i] = math.sqrt(max(P[i, i], 0.0))
             out_acc_nis[k] = s[O_last_acc_nis]
             out_mag_nis[k] = s[O_last_mag_nis] if flags & (F_MAG | F_MAG_FORCED) else math.nan
+            out_vel_nis[k] = s[O_last_vel_nis]
             for i in range(3):
                 out_acc_y[k, i] = s[O_last_acc_y + i]
                 out_mag_y[k, i] = s[O_last_mag_y + i]

@@ -8,10 +8,12 @@ is the project's one convention (:mod:`initcal.model`)::
 
     raw = D @ omega + b,    omega = inv(D) @ (raw - b)
 
-filterpy vocabulary: ``x`` (33, 1) the nominal state ``[rotation vector of q (rad), v, v_c, vec(D), b, ba, vec(E)]``
-(``ba`` the accelerometer's bias, m/s^2, body frame; ``E`` its scale and misalignment error, a consider
-state, always 0); ``P`` the covariance of the error state ``[eps, v, v_c, d, db, dba, e]`` at the current sample; ``predict`` (one gyro
-sample), ``update`` (close the open update interval: accelerometer, rest and magnetometer updates),
+filterpy vocabulary: ``x`` (34, 1) the nominal state ``[rotation vector of q (rad), v, v_c, vec(D), b, ba, psi_ref,
+vec(E)]`` (``ba`` the accelerometer's bias, m/s^2, body frame; ``psi_ref`` the reference field's heading, rad, the
+magnetic declination once a velocity aid has made the world frame true north; ``E`` the accelerometer's scale
+and misalignment error, a consider state, always 0); ``P`` the covariance of the error state
+``[eps, v, v_c, d, db, dba, dpsi, e]`` at the current sample; ``predict`` (one gyro
+sample), ``update`` (close the open update interval: accelerometer, velocity aid, rest and magnetometer updates),
 ``x_prior``/``P_prior`` (after the last prediction), ``x_post``/``P_post`` (after the last update), ``y``,
 ``S``, ``SI`` (the last accelerometer update), ``log_likelihood``, ``mahalanobis``; ``filterpy.common.Saver``
 records it (``Saver(ekf, skip_private=True, ignore=("state", "mag_ref", "start_turn"))``: those are a dict and
@@ -32,21 +34,24 @@ from initcal import quaternion as qt
 from initcal.model import GyroCalibration
 
 from . import core
-from .config import EKFOptions, NoiseConfig, config_from_dict, factory_prior
+from .config import DECLINATION_GIVEN_STD_DEG, EKFOptions, NoiseConfig, config_from_dict, factory_prior
 
-STATE_VERSION = 6
+STATE_VERSION = 7
 #: the kernel's counters: CAL.json's diagnostics under these names, ``n_updates`` without the ``n_``
 _COUNTERS = ("n_samples", "n_intervals", "n_acc", "n_acc_downweighted", "n_mag", "n_mag_rejected", "n_mag_forced",
-             "n_rest", "n_mag_new_ref")
+             "n_rest", "n_mag_new_ref", "n_vel", "n_vel_downweighted")
 #: fields of the kernel state that describe the last interval's outcome (outputs, not needed to resume)
-_OUTCOME = {"last_acc_y", "last_acc_nis", "last_mag_y", "last_mag_nis", "last_flags", "last_S"}
+_OUTCOME = {"last_acc_y", "last_acc_nis", "last_mag_y", "last_mag_nis", "last_vel_nis", "last_flags", "last_S"}
 
 
 def _nominal(s):
-    """filterpy's ``x`` of a kernel state ``s``: [rotation vector of q, v, v_c, vec(D), b, ba, vec(E) = 0] as
-    (33, 1) (E, the accelerometer's scale and misalignment error, is a consider state: nominally zero)."""
+    """filterpy's ``x`` of a kernel state ``s``: [rotation vector of q, v, v_c, vec(D), b, ba, psi_ref, vec(E) = 0]
+    as (34, 1) (psi_ref the reference field's heading, rad; E, the accelerometer's scale and misalignment error,
+    is a consider state: nominally zero)."""
     part = lambda name: s[core.LAYOUT[name][0]:core.LAYOUT[name][0] + core.LAYOUT[name][1]]  # noqa: E731
-    return np.concatenate([qt.to_rotvec(part("q")), part("v"), part("v_c"), part("D"), part("b"), part("ba"), np.zeros(9)])[:, None]
+    ref = part("mag_ref")
+    return np.concatenate([qt.to_rotvec(part("q")), part("v"), part("v_c"), part("D"), part("b"), part("ba"),
+                           [math.atan2(ref[1], ref[0])], np.zeros(9)])[:, None]
 
 
 class EKFResult(TypedDict):
@@ -56,9 +61,9 @@ class EKFResult(TypedDict):
     output unit; D_std (N, 3, 3), b_std (N, 3), attitude_std (N, 3) rad (world-frame error about N, E, D),
     v_std (N, 3) m/s, acc_bias_std (N, 3) m/s^2: 1-sigma after the most recent update; update (N,) bool, an update interval closed on this
     sample; flags (N,) int, the interval's bits (``estimator.core.F_*``); acc_used, acc_downweighted, mag_used,
-    mag_rejected, mag_forced, rest (N,) bool, from the flags; acc_innovation (N, 3) m/s (velocity increment,
-    NED), acc_nis (N,), mag_innovation (N, 3) (heading mode: rad in column 0), mag_nis (N,): NaN where no
-    update ran.
+    mag_rejected, mag_forced, rest, vel_used (N,) bool, from the flags; acc_innovation (N, 3) m/s (velocity
+    increment, NED), acc_nis (N,), mag_innovation (N, 3) (heading mode: rad in column 0), mag_nis (N,), vel_nis
+    (N,) (the velocity aid's): NaN where no update ran.
     """
 
     t: np.ndarray
@@ -83,6 +88,8 @@ class EKFResult(TypedDict):
     acc_nis: np.ndarray
     mag_innovation: np.ndarray
     mag_nis: np.ndarray
+    vel_used: np.ndarray
+    vel_nis: np.ndarray
 
 
 class GyroCalEKF(ExtendedKalmanFilter):
@@ -157,7 +164,9 @@ class GyroCalEKF(ExtendedKalmanFilter):
             max_open_time=o.max_open_time, mag_learns_matrix=float(o.mag_learns_matrix),
             mag_heading_th=math.radians(o.mag_heading_th), mag_heading_reject_time=o.mag_heading_reject_time,
             mag_bad_share=o.mag_bad_share, motion_tau=n.motion_tau, acc_offset_rw=n.acc_offset_rw,
-            gap_ang_acc=n.gap_ang_acc, nominal_dt=1.0 / self.rate)
+            gap_ang_acc=n.gap_ang_acc, nominal_dt=1.0 / self.rate, vel_aid_std=n.vel_aid_std,
+            declination=math.radians(o.declination or 0.0),
+            declination_std=n.declination_std if o.declination is None else math.radians(DECLINATION_GIVEN_STD_DEG))
         for k, v in vals.items():
             self._p[core.PI[k]] = v
 
@@ -189,7 +198,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         Keys: ``version``, ``unit`` (the gyro's), ``rate``, ``noise`` and ``options`` (the configuration),
         ``params`` (the kernel's constants derived from them, as used), and one key per field of
         :data:`estimator.core.LAYOUT` (attitude ``q``, ``v``, ``v_c``, ``D``, ``M``,
-        ``b``, ``ba``, ``P`` (33x33 as a list of rows), the open interval's sums, the rest detector, the reference
+        ``b``, ``ba``, ``P`` (34x34 as a list of rows), the open interval's sums, the rest detector, the reference
         field and disturbance timers, the start-up sums, the counters).  Setting it validates keys, shapes and
         finiteness and raises ``ValueError`` naming the first problem.
         """
@@ -309,12 +318,12 @@ class GyroCalEKF(ExtendedKalmanFilter):
 
     @property
     def x(self):
-        """Nominal state (33, 1): rotation vector of q (rad), v, v_c (m/s), vec(D) row-major, b, ba (m/s^2)."""
+        """Nominal state (34, 1): rotation vector of q (rad), v, v_c (m/s), vec(D) row-major, b, ba (m/s^2), psi_ref (rad), vec(E) = 0."""
         return _nominal(self._s)
 
     @property
     def P(self):
-        """Covariance of the error state at the current sample (33, 33), a copy; assignable."""
+        """Covariance of the error state at the current sample (34, 34), a copy; assignable."""
         return core.covariance_now(self._s, self._p)
 
     @P.setter
@@ -332,7 +341,8 @@ class GyroCalEKF(ExtendedKalmanFilter):
         their covariance, dropping their correlation with attitude and velocity)."""
         cnt = {k: int(self._s[core.LAYOUT[k][0]]) for k in _COUNTERS}
         return GyroCalibration(self.D, self.b, self.P[core.MAT.start:core.BIA.stop, core.MAT.start:core.BIA.stop].copy(), unit=self.unit, method="ekf",
-                               diagnostics={**cnt, "update_rate": self.options.update_rate})
+                               diagnostics={**cnt, "update_rate": self.options.update_rate,
+                                            "mag_ref_ned": None if self.mag_ref is None else self.mag_ref.tolist()})
 
     @calibration.setter
     def calibration(self, cal):
@@ -349,6 +359,16 @@ class GyroCalEKF(ExtendedKalmanFilter):
         """Reference field in NED (magnetometer unit), or None before the start-up has set it."""
         ref = self._view("mag_ref")
         return ref.copy() if np.any(ref) else None
+
+    @property
+    def declination(self):
+        """(deg, 1-sigma deg): the reference field's heading in the world frame once a velocity aid has made it
+        true north (the magnetic declination, positive east), or None (no aid yet, or no field)."""
+        ref = self.mag_ref
+        if ref is None or self._s[core.O_dec_open] < 0.5 or self._P_internal()[core.DEC, core.DEC] <= 0.0:
+            return None
+        return (math.degrees(math.atan2(ref[1], ref[0])),
+                math.degrees(math.sqrt(self._P_internal()[core.DEC, core.DEC])))
 
     @property
     def initialized(self):
@@ -459,22 +479,22 @@ class GyroCalEKF(ExtendedKalmanFilter):
 
     @property
     def x_prior(self):
-        """Nominal state after the last prediction (= the current one), (33, 1)."""
+        """Nominal state after the last prediction (= the current one), (34, 1)."""
         return self.x
 
     @property
     def P_prior(self):
-        """Covariance after the last prediction (= the current one), (33, 33)."""
+        """Covariance after the last prediction (= the current one), (34, 34)."""
         return self.P
 
     @property
     def x_post(self):
-        """Nominal state right after the last update, (33, 1)."""
+        """Nominal state right after the last update, (34, 1)."""
         return _nominal(self._post)
 
     @property
     def P_post(self):
-        """Covariance right after the last update, (33, 33)."""
+        """Covariance right after the last update, (34, 34)."""
         return self._post[core.O_P:core.O_P + core.NX ** 2].reshape(core.NX, core.NX).copy()
 
     def _measurements(self, acc, mag):
@@ -490,10 +510,11 @@ class GyroCalEKF(ExtendedKalmanFilter):
             has_m = bool(np.all(np.isfinite(m)))
         return a, has_a, m, has_m
 
-    def step(self, gyro, acc=None, mag=None, dt=None):
+    def step(self, gyro, acc=None, mag=None, dt=None, vel=None):
         """Process one sample: raw gyro (output unit), accelerometer (m/s^2) and magnetometer (any unit), all
         body frame, each a sequence of 3 numbers; ``acc``/``mag`` None (or with a NaN) where that sensor has no
-        new reading; ``dt`` s since the previous sample (None: 1/rate).  Returns the flags of the interval it
+        new reading; ``dt`` s since the previous sample (None: 1/rate); ``vel`` a velocity aid (GNSS), NED m/s,
+        valid at this sample's time, or None (at most one per update interval is used, the last).  Returns the flags of the interval it
         closed (0 if none; bits ``estimator.core.F_*``).  During the start-up window (``options.init_time``,
         until :attr:`initialized`) the attitude is that of the provisional gyro-carried frame, not yet NED
         (:meth:`run` turns the start-up rows of its result onto NED once leveled)."""
@@ -507,15 +528,20 @@ class GyroCalEKF(ExtendedKalmanFilter):
             if mag is not None and self._mag_on:
                 m0, m1, m2 = mag
                 has |= 2
+            v0 = v1 = v2 = 0.0
+            if vel is not None:
+                v0, v1, v2 = vel
+                has |= 4
         except (TypeError, ValueError):
-            for v, what in ((gyro, "gyro"), (acc, "acc"), (mag, "mag")):
+            for v, what in ((gyro, "gyro"), (acc, "acc"), (mag, "mag"), (vel, "vel")):
                 if v is not None:
                     self._vec(v, what)
             raise
         dt = self._rate_dt if dt is None else dt
         self._s[core.O_t_last_set] = 0.0
         st = core.sample_scalars(self._s, self._p, float(g0), float(g1), float(g2), float(a0), float(a1),
-                                 float(a2), float(m0), float(m1), float(m2), has, float(dt))
+                                 float(a2), float(m0), float(m1), float(m2), has, float(dt), float(v0), float(v1),
+                                 float(v2))
         if st < 0:  # the kernel changed nothing
             if st == -1:
                 raise ValueError("gyro is not finite (NaN or inf)")
@@ -566,7 +592,8 @@ class GyroCalEKF(ExtendedKalmanFilter):
     def run(self, log) -> EKFResult:
         """Filter a whole log (an :class:`initcal.ImuLog`: ``t`` s, ``gyro`` raw, ``acc`` m/s^2, ``mag``
         optional; rows of ``acc`` or ``mag`` with NaN mean "no reading of that sensor at this sample", so
-        sensors at their own rates are logged on the gyro's time line).  Continues from the current state (a
+        sensors at their own rates are logged on the gyro's time line; ``vel``, a velocity aid, NED m/s, NaN rows
+        without a fix, optional).  Continues from the current state (a
         fresh filter starts with the start-up window).  Returns :class:`EKFResult`."""
         t = np.ascontiguousarray(log.t, dtype=float)
         N = len(t)
@@ -584,6 +611,16 @@ class GyroCalEKF(ExtendedKalmanFilter):
             mag = np.where(has_mag[:, None], mag, 0.0)
         else:
             mag, has_mag = np.zeros((N, 3)), np.zeros(N, dtype=bool)
+        vel = getattr(log, "vel", None)
+        if vel is not None:
+            vel = np.ascontiguousarray(vel, dtype=float)
+            if vel.shape != (N, 3):
+                raise ValueError(f"run: the velocity aid must be (N, 3), not {vel.shape}")
+            has_vel = np.all(np.isfinite(vel), axis=1)
+            vel = np.where(has_vel[:, None], vel, 0.0)
+        else:
+            vel, has_vel = np.zeros((N, 3)), np.zeros(N, dtype=bool)
+        vel_nis = np.full(N, np.nan)
         out_q = np.empty((N, 4))
         out_v = np.empty((N, 3))
         out_D = np.empty((N, 9))
@@ -594,8 +631,9 @@ class GyroCalEKF(ExtendedKalmanFilter):
         acc_y, mag_y = np.empty((N, 3)), np.empty((N, 3))
         k = 0
         while k < N:
-            k, needs_level = core.run_batch(self._s, self._p, t, gyro, acc, has_acc, mag, has_mag, k, out_q, out_v,
-                                            out_D, out_b, out_std, out_flags, acc_nis, mag_nis, acc_y, mag_y)
+            k, needs_level = core.run_batch(self._s, self._p, t, gyro, acc, has_acc, mag, has_mag, vel, has_vel, k,
+                                            out_q, out_v, out_D, out_b, out_std, out_flags, acc_nis, mag_nis, acc_y,
+                                            mag_y, vel_nis)
             if needs_level:
                 turn = self._level()
                 # the start-up samples' attitudes were in the provisional frame: turned onto NED with it
@@ -612,4 +650,5 @@ class GyroCalEKF(ExtendedKalmanFilter):
             acc_used=(flags & core.F_ACC) > 0, acc_downweighted=(flags & core.F_ACC_DOWN) > 0,
             mag_used=(flags & (core.F_MAG | core.F_MAG_FORCED)) > 0, mag_rejected=(flags & core.F_MAG_REJECTED) > 0,
             mag_forced=(flags & core.F_MAG_FORCED) > 0, rest=(flags & core.F_REST) > 0,
-            acc_innovation=acc_y, acc_nis=acc_nis, mag_innovation=mag_y, mag_nis=mag_nis)
+            acc_innovation=acc_y, acc_nis=acc_nis, mag_innovation=mag_y, mag_nis=mag_nis,
+            vel_used=(flags & core.F_VEL) > 0, vel_nis=vel_nis)

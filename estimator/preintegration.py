@@ -275,3 +275,26 @@ def rest_intervals(t, gyro, acc, D, b, knots, th_gyr, th_acc, min_t, tau):
     at_rest = steady & (since >= min_t)
     bad = np.concatenate([[0], np.cumsum(~at_rest)])
     return (bad[knots[1:] + 1] - bad[knots[:-1]]) == 0
+
+
+def aid_at_knots(t, q, acc, vel, knots, gravity):
+    """A velocity aid at the knots: for knot ``k`` >= 1, the last aid sample ``j`` in ``(knots[k-1], knots[k]]``
+    carried to the knot by the accelerometer, ``vel[j] + sum_{j < i <= knots[k]} (R(q_i) f_i + g_ned) dt_i`` (the
+    EKF's :func:`estimator.core.aid_velocity`; ``q`` the sample attitudes, ``f`` the bias-corrected specific
+    force, m/s^2, sample ``i`` holding over ``(t[i-1], t[i]]``).  Returns ``(v_ref (K-1, 3) m/s NED, has (K-1,)
+    bool)``; rows without an aid sample are 0 and False."""
+    K = len(knots)
+    out, has = np.zeros((K - 1, 3)), np.zeros(K - 1, dtype=bool)
+    fix = np.flatnonzero(np.all(np.isfinite(vel), axis=1))
+    if K < 2 or not len(fix):
+        return out, has
+    fw = np.nan_to_num(qt.rotate(q, acc))
+    fw[:, 2] += gravity
+    inc = np.zeros_like(fw)
+    inc[1:] = fw[1:] * np.diff(t)[:, None]
+    cum = np.cumsum(inc, axis=0)
+    pos = np.searchsorted(fix, knots[1:], side="right") - 1
+    j = fix[np.maximum(pos, 0)]
+    has = (pos >= 0) & (j > knots[:-1])
+    out[has] = vel[j[has]] + cum[knots[1:][has]] - cum[j[has]]
+    return out, has

@@ -74,8 +74,8 @@ from initcal.model import GyroCalibration
 from .config import EKFOptions, NoiseConfig, factory_prior
 from .core import gap_rotation_std
 from .ekf import GyroCalEKF
-from .preintegration import (chart, chart_inv, initial_attitude, initial_velocity, knot_indices, knot_windows,
-                             preintegrate, rest_intervals, spread, velocity_increments, window_mean)
+from .preintegration import (aid_at_knots, chart, chart_inv, initial_attitude, initial_velocity, knot_indices,
+                             knot_windows, preintegrate, rest_intervals, spread, velocity_increments, window_mean)
 from .smoother_problem import (MAG_COLS, MAG_MODES, MOTION_COLS, N_PRIOR, REST_COLS, Problem, assemble,
                                assemble_jacobian, build, irls_weight, stacked)
 
@@ -391,7 +391,16 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
     # the EKF's zero-rate update) and no velocity (zupt_std 0: no zero-velocity term, as the EKF)
     w_rot = np.where(rest, 1.0 / (max(cfg.rest_rate_std, 1e-9) * scale * dts), 0.0)
     w_zupt = np.where(rest & (cfg.zupt_std > 0), 1.0 / max(cfg.zupt_std, 1e-300), 0.0)
-    rest_block = np.hstack([A, np.broadcast_to(lin.D, (K - 1, 9)), w_rot[:, None], w_zupt[:, None]])
+    # a velocity aid (GNSS) at the knot, with the rest's zero velocity by their weights (one residual)
+    v_ref = np.zeros((K - 1, 3))
+    if getattr(log, "vel", None) is not None:
+        v_aid, has_aid = aid_at_knots(t, qs, log.acc - lin.ba, log.vel, knots, cfg.gravity)
+        w_aid = np.where(has_aid, 1.0 / cfg.vel_aid_std, 0.0)
+        w_vel = np.sqrt(w_zupt**2 + w_aid**2)
+        v_ref = w_aid[:, None] ** 2 * v_aid / np.where(w_vel > 0, w_vel**2, 1.0)[:, None]
+    else:
+        w_vel = w_zupt
+    rest_block = np.hstack([A, np.broadcast_to(lin.D, (K - 1, 9)), w_rot[:, None], w_vel[:, None], v_ref])
     n_mag = np.zeros(K, dtype=int)
     white = None
     if mag.mode == "off":
@@ -659,7 +668,7 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
     chi = {"gyro": (float(np.sum(rg**2)), rg.size), "acc": (float(np.sum(ra**2)), 3 * int(np.sum(lz.n_acc > 0))),
            "motion": (float(np.sum(ro**2)), 3 * int(np.sum(lz.blocks["motion"][:, MOTION_COLS["w_motion"]] > 0))),
            "rest": (float(np.sum(rr**2)), 3 * sum(int(np.count_nonzero(lz.blocks["rest"][:, REST_COLS[k]]))
-                                                   for k in ("w_rot", "w_zupt")))}
+                                                   for k in ("w_rot", "w_vel")))}
     if rm is not None:
         chi["mag"] = (float(np.sum(rm**2)), rm.shape[1] * int(np.sum(_mag_col(lz, mag, "w") > 0)))
     if S > 1:
@@ -875,6 +884,10 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
         if isinstance(attitude_init, str) and attitude_init == "ekf":
             start = GyroCalibration(prior.theta[:9].reshape(3, 3), prior.theta[9:], cov, unit=prior_cal.unit)
             q_ekf, cal_ekf = ekf_initial(sub_log, start, cfg, opts.field_ned, mag_mode, ekf_opts)
+            if w == 0 and opts.field_ned is None and sub_log.has_vel and mag_mode != "off":
+                # a velocity aid makes the EKF's world frame true north: the field's heading is its declination
+                ref = cal_ekf.diagnostics.get("mag_ref_ned")
+                opts = dataclasses.replace(opts, field_ned=None if ref is None else np.asarray(ref, float))
             q_init, theta_lin = _after_startup(sub_log, q_ekf, cal_ekf.vector)[knots], cal_ekf.vector
         elif attitude_init is not None and not isinstance(attitude_init, str):
             if w == 0 and linearize_about is not None:

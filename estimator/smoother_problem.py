@@ -21,9 +21,10 @@ Terms (each a CasADi ``Function`` of its local variables, mapped over the knots)
   (``C_k = int R(sub) dt``, the interval's rotation-weighted time), and the
   Ornstein-Uhlenbeck prior of the EKF
   ``w_o (v_{k+1} - phi_k v_k)``, the latter under the robust loss;
-* rest, per interval ``(delta_k, delta_{k+1}, v_{k+1}, dD)`` (weight 0 unless the interval is at rest): no
-  rotation ``w_r D 2 vec(q_k^* ⊗ q_{k+1})`` (in the gyro's output unit, as the EKF's zero-rate update: the
-  rate a rest allows is not shrunk by a larger D) and no velocity ``w_z v_{k+1}``;
+* rest and velocity, per interval ``(delta_k, delta_{k+1}, v_{k+1}, dD)``: at a rest no rotation
+  ``w_r D 2 vec(q_k^* ⊗ q_{k+1})`` (in the gyro's output unit, as the EKF's zero-rate update: the rate a rest
+  allows is not shrunk by a larger D; weight 0 elsewhere), and a measured velocity ``w_v (v_{k+1} - v_ref)``: a
+  rest's zero and a velocity aid's sample (carried to the knot), combined by their weights;
 * magnetometer, per knot: heading ``w_m (y_k + e_3^T Rbar_k delta_k)`` (``y_k`` the wrapped heading error of
   the window's world-frame mean field; only the rotation about the vertical enters, so the field never tilts
   the attitude) or the 3-D field ``w_m (mbar_k - R(q_k)^T m)``, under the robust loss;
@@ -112,8 +113,9 @@ GYRO_COLS, N_GYRO = columns(("A", 4), ("B", 4), ("J", 36), ("D", 9), ("w", 1))
 #: w_motion
 MOTION_COLS, N_MOTION = columns(("R", 9), ("F", 3), ("JF", 36), ("C", 9), ("gT", 1), ("w_acc", 1), ("phi", 1),
                                 ("w_motion", 1))
-#: rest term: A = qbar_k^* qbar_{k+1}, D at the linearisation point (row-major), w_rot (1 / output unit), w_zupt (s/m)
-REST_COLS, N_REST = columns(("A", 4), ("D", 9), ("w_rot", 1), ("w_zupt", 1))
+#: rest and velocity term: A = qbar_k^* qbar_{k+1}, D at the linearisation point (row-major), w_rot (1 / output
+#: unit), w_vel (s/m) and v_ref (m/s, NED): the knot's measured velocity (a rest's zero, a velocity aid's)
+REST_COLS, N_REST = columns(("A", 4), ("D", 9), ("w_rot", 1), ("w_vel", 1), ("v_ref", 3))
 #: magnetometer, heading: e_3^T Rbar_k (3), y_k (1), w (1); field: Rbar_k^T row-major (9), mbar_k (3), w (1);
 #: both: the robust loss's scale c (whitened units)
 MAG_COLS = {"heading": columns(("row", 3), ("y", 1), ("w", 1), ("c", 1)),
@@ -241,7 +243,7 @@ def _rest_term():
     c = REST_COLS
     e = _qmul(_qmul(_conj(_chart(d0)), pr[c["A"]]), _chart(d1))
     D = ca.reshape(pr[c["D"]] + dD, 3, 3).T
-    r = ca.vertcat(pr[c["w_rot"]] * D @ (2 * e[1:4]), pr[c["w_zupt"]] * v1)
+    r = ca.vertcat(pr[c["w_rot"]] * D @ (2 * e[1:4]), pr[c["w_vel"]] * (v1 - pr[c["v_ref"]]))
     z = ca.vertcat(d0, d1, v1, dD)
     Jz = ca.jacobian(r, z)
     args = [d0, d1, v1, dD, pr]

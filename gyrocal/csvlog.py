@@ -1,7 +1,8 @@
 """Reading and writing the gyrocal CSV log.
 
-The pinned format: a header row ``t,gx,gy,gz,ax,ay,az`` and optionally ``mx,my,mz``; t in s, gyro raw in
-rad/s, accelerometer in m/s^2, magnetometer in any unit.  Other column names map onto these through
+The pinned format: a header row ``t,gx,gy,gz,ax,ay,az`` and optionally ``mx,my,mz`` and ``vn,ve,vd``; t in s,
+gyro raw in rad/s, accelerometer in m/s^2, magnetometer in any unit, a velocity aid (GNSS) in m/s, NED (true
+north), valid at the row's t, its three cells empty (or ``nan``) on the rows without a fix.  Other column names map onto these through
 ``columns`` (``{"t": "Time (s)", "gx": "Gyroscope X (deg/s)", ...}``) and other units through ``gyro_unit``
 ("rad/s", "deg/s" or "counts" kept as is), ``acc_unit`` ("m/s^2" or "g") and ``time_unit`` ("s", "ms", "us").
 """
@@ -24,6 +25,7 @@ from .textfile import read_text
 
 REQUIRED = ("t", "gx", "gy", "gz", "ax", "ay", "az")
 MAG = ("mx", "my", "mz")
+VEL = ("vn", "ve", "vd")
 GYRO_UNITS = {"rad/s": 1.0, "deg/s": DEG, "counts": 1.0}
 ACC_UNITS = {"m/s^2": 1.0, "m/s2": 1.0, "g": G}
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
@@ -68,7 +70,8 @@ def read_csv(path, columns=None, gyro_unit="rad/s", acc_unit="m/s^2", time_unit=
         first_row = 1
         no_data = f"{name}: the file is empty"
         use_mag = all(k in mapping for k in MAG)
-        wanted = list(REQUIRED) + (list(MAG) if use_mag else [])
+        use_vel = all(k in mapping for k in VEL)
+        wanted = list(REQUIRED) + (list(MAG) if use_mag else []) + (list(VEL) if use_vel else [])
         idx = {k: mapping[k] for k in wanted}
     else:
         # without quotes and lone CRs (the fast path's condition) the first record is the first line
@@ -76,7 +79,7 @@ def read_csv(path, columns=None, gyro_unit="rad/s", acc_unit="m/s^2", time_unit=
         header = [h.strip() for h in head[0]]
         first_row = 2
         no_data = f"{name}: header only, no data rows"
-        mapping = {k: k for k in REQUIRED + MAG}
+        mapping = {k: k for k in REQUIRED + MAG + VEL}
         mapping.update(columns or {})
         missing = [mapping[k] for k in REQUIRED if mapping[k] not in header]
         if missing:
@@ -88,7 +91,8 @@ def read_csv(path, columns=None, gyro_unit="rad/s", acc_unit="m/s^2", time_unit=
                 f"{', '.join(repr(h) for h in header[:12])}; {hint}"
             )
         use_mag = all(mapping[k] in header for k in MAG)
-        wanted = list(REQUIRED) + (list(MAG) if use_mag else [])
+        use_vel = all(mapping[k] in header for k in VEL)
+        wanted = list(REQUIRED) + (list(MAG) if use_mag else []) + (list(VEL) if use_vel else [])
         idx = {k: header.index(mapping[k]) for k in wanted}
     arr = None if lines is None else _fast_table(lines, delimiter, [idx[k] for k in wanted], first_row - 1)
     if arr is None:
@@ -102,6 +106,9 @@ def read_csv(path, columns=None, gyro_unit="rad/s", acc_unit="m/s^2", time_unit=
             for j, k in enumerate(wanted):
                 col = idx[k]
                 cell = row[col].strip() if col < len(row) else ""
+                if cell == "" and k in VEL:  # no fix on this row
+                    arr[i, j] = np.nan
+                    continue
                 try:
                     arr[i, j] = float(cell)
                 except ValueError:
@@ -111,9 +118,10 @@ def read_csv(path, columns=None, gyro_unit="rad/s", acc_unit="m/s^2", time_unit=
     gyro = arr[:, 1:4] * GYRO_UNITS[gyro_unit]
     acc = arr[:, 4:7] * ACC_UNITS[acc_unit]
     mag = arr[:, 7:10] if use_mag else None
+    vel = arr[:, len(wanted) - 3:] if use_vel else None
     log = ImuLog(t, gyro, acc, mag, units={"gyro": "counts" if gyro_unit == "counts" else "rad/s",
-                                           "acc": "m/s^2", "mag": "as given"},
-                 meta={"source": name, "format": "csv"})
+                                           "acc": "m/s^2", "mag": "as given", **({"vel": "m/s"} if use_vel else {})},
+                 meta={"source": name, "format": "csv"}, vel=vel)
     # validation reports data rows; shift by one for the header row
     try:
         log.meta["validation"] = log.validate(max_gap=max_gap, source=name)
@@ -175,9 +183,12 @@ def _shift_rows(msg):
 
 
 def write_csv(log: ImuLog, path_or_buffer):
-    """Write ``log`` in the pinned format (t, gyro in its unit, acc in m/s^2, mag if present)."""
-    cols = list(REQUIRED) + (list(MAG) if log.mag is not None else [])
-    parts = [log.t[:, None], log.gyro, log.acc] + ([log.mag] if log.mag is not None else [])
+    """Write ``log`` in the pinned format (t, gyro in its unit, acc in m/s^2, mag and the velocity aid if present;
+    the aid's cells are ``nan`` on the rows without a fix)."""
+    vel = getattr(log, "vel", None)
+    cols = list(REQUIRED) + (list(MAG) if log.mag is not None else []) + (list(VEL) if vel is not None else [])
+    parts = ([log.t[:, None], log.gyro, log.acc] + ([log.mag] if log.mag is not None else [])
+             + ([vel] if vel is not None else []))
     data = np.hstack(parts)
     buf = io.StringIO()
     buf.write(",".join(cols) + "\n")

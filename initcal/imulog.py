@@ -6,6 +6,8 @@ Frames and units (the same for every reader and the simulator):
 * ``gyro``: raw gyro output, body (sensor) frame, in ``units["gyro"]`` (rad/s unless the log says otherwise);
 * ``acc``: accelerometer specific force, body frame, m/s^2 (at rest it points *up*, magnitude ~9.81);
 * ``mag``: magnetometer, body frame, any unit (``units["mag"]``), or ``None``;
+* ``vel``: a velocity aid (GNSS), world frame NED, m/s, valid at the row's time ``t``: NaN rows where there is
+  no fix (an aid comes at a few Hz on the gyro's time line), or ``None``;
 * ``truth``: optional dict of ground truth arrays, e.g. ``"quat"`` (N, 4) body->NED, scalar first;
   ``"omega"`` (N, 3) true rate in rad/s.
 """
@@ -18,6 +20,8 @@ import numpy as np
 
 from .errors import InputError
 
+#: m/s; a velocity aid faster than this is not a velocity in m/s (a unit error), not a vehicle of ours
+MAX_AID_SPEED = 350.0
 
 @dataclass
 class ImuLog:
@@ -28,6 +32,7 @@ class ImuLog:
     units: dict[str, str] = field(default_factory=lambda: {"gyro": "rad/s", "acc": "m/s^2", "mag": "arb"})
     truth: dict[str, np.ndarray] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
+    vel: np.ndarray | None = None
 
     def __post_init__(self):
         self.t = np.asarray(self.t, dtype=float)
@@ -35,6 +40,8 @@ class ImuLog:
         self.acc = np.asarray(self.acc, dtype=float)
         if self.mag is not None:
             self.mag = np.asarray(self.mag, dtype=float)
+        if self.vel is not None:
+            self.vel = np.asarray(self.vel, dtype=float)
 
     def __len__(self):
         return len(self.t)
@@ -65,7 +72,13 @@ class ImuLog:
         return ImuLog(
             self.t[sl], self.gyro[sl], self.acc[sl], None if self.mag is None else self.mag[sl],
             dict(self.units), {k: v[sl] for k, v in self.truth.items()}, dict(self.meta),
+            None if self.vel is None else self.vel[sl],
         )
+
+    @property
+    def has_vel(self):
+        """Whether the log carries a velocity aid with at least one fix."""
+        return self.vel is not None and bool(np.isfinite(self.vel).all(axis=1).any())
 
     def validate(self, max_gap=None, source="log"):
         """Check shapes, finiteness and time stamps; raise :class:`InputError` naming the first problem.
@@ -79,7 +92,7 @@ class ImuLog:
             raise InputError(f"{source}: no data rows")
         if n < 10:
             raise InputError(f"{source}: only {n} data rows; a calibration needs a recording of many samples")
-        for name in ("gyro", "acc", "mag"):
+        for name in ("gyro", "acc", "mag", "vel"):
             arr = getattr(self, name)
             if arr is None:
                 continue
@@ -93,6 +106,18 @@ class ImuLog:
             if bad.any():
                 row = int(np.argwhere(bad.reshape(n, -1).any(axis=1))[0, 0])
                 raise InputError(f"{source}: row {row + 1}: {name} is not finite (NaN or inf)")
+        if self.vel is not None:
+            fix = np.isfinite(self.vel)
+            part = fix.any(axis=1) & ~fix.all(axis=1)
+            if part.any():
+                row = int(np.argmax(part))
+                raise InputError(f"{source}: row {row + 1}: the velocity aid has some components and not others "
+                                 f"(a row without a fix is empty or NaN in all three)")
+            fast = np.linalg.norm(np.where(fix, self.vel, 0.0), axis=1) > MAX_AID_SPEED
+            if fast.any():
+                row = int(np.argmax(fast))
+                raise InputError(f"{source}: row {row + 1}: velocity aid of {np.linalg.norm(self.vel[row]):.1f} m/s "
+                                 f"(more than {MAX_AID_SPEED:g} m/s: not a velocity in m/s)")
         dt = np.diff(self.t)
         if np.any(dt == 0):
             row = int(np.argmax(dt == 0)) + 1

@@ -49,10 +49,13 @@ def attitude_errors(q_est, q_ref, mask=None):
 
 
 def write_log_csv(path, log):
-    """The log as the CSV ``gyrocal`` reads: header ``t,gx,gy,gz,ax,ay,az[,mx,my,mz]`` (s, gyro unit, m/s^2,
-    magnetometer unit), 9 significant digits."""
-    cols = [log.t[:, None], log.gyro, log.acc] + ([log.mag] if log.mag is not None else [])
-    names = "t,gx,gy,gz,ax,ay,az" + (",mx,my,mz" if log.mag is not None else "")
+    """The log as the CSV ``gyrocal`` reads: header ``t,gx,gy,gz,ax,ay,az[,mx,my,mz][,vn,ve,vd]`` (s, gyro unit,
+    m/s^2, magnetometer unit, velocity aid m/s NED with ``nan`` between fixes), 9 significant digits."""
+    vel = getattr(log, "vel", None)
+    cols = ([log.t[:, None], log.gyro, log.acc] + ([log.mag] if log.mag is not None else [])
+            + ([vel] if vel is not None else []))
+    names = "t,gx,gy,gz,ax,ay,az" + (",mx,my,mz" if log.mag is not None else "") + (",vn,ve,vd" if vel is not None
+                                                                                       else "")
     np.savetxt(path, np.hstack(cols), delimiter=",", header=names, comments="", fmt="%.9g")
 
 

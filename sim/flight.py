@@ -143,7 +143,8 @@ def offset_calibration(rng, low=0.01, high=0.02, bias=0.01, unit="rad/s"):
 
 def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration | None = None, rng=None,
                     gyro_noise=5e-4, bias_rw=1e-5, acc_noise=0.05, mag_noise=0.5, with_mag=True, acc_bias=0.0,
-                    acc_scale=0.0, mag_wander=0.0, mag_wander_tau=2.0, **overrides):
+                    acc_scale=0.0, mag_wander=0.0, mag_wander_tau=2.0, gnss_rate=0.0, gnss_noise=0.05,
+                    gnss_wander=0.03, gnss_wander_tau=1.0, **overrides):
     """A simulated flight log (:class:`initcal.ImuLog` with truth) for the online calibration filter.
 
     ``gyro_noise`` is the white noise density (rad/s/sqrt(Hz); per-sample std ``gyro_noise * sqrt(rate)``),
@@ -154,6 +155,10 @@ def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration |
     ``(I + E) f`` with each entry of E drawn N(0, acc_scale^2) (scale and misalignment errors).  ``mag_wander``
     (rad): the field's heading wanders by an Ornstein-Uhlenbeck angle of this std and correlation time
     ``mag_wander_tau`` s about the vertical (an indoor field's inhomogeneity as the sensor moves through it).
+    ``gnss_rate`` (Hz, 0: none): a GNSS velocity aid in ``log.vel`` (NED, m/s, NaN between fixes), the true
+    velocity (``truth["velocity"]``; integrated from the linear acceleration where the motion does not track it)
+    plus white noise ``gnss_noise`` and an Ornstein-Uhlenbeck error of std ``gnss_wander`` and correlation time
+    ``gnss_wander_tau`` s per axis (a receiver's velocity errors are correlated), on the fixes' samples.
     Each extra error is drawn only when it is non-zero; ``log.meta["true_acc_bias"]`` (3,) m/s^2 and
     ``["true_acc_matrix"]`` (3, 3) hold the accelerometer's (it reads ``matrix @ (f + bias + noise)``).  ``truth`` is
     the true gyro calibration (default: :func:`random_calibration` with 1 % matrix errors).  ``config`` is a
@@ -194,5 +199,32 @@ def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration |
         m_world = np.column_stack([c * m_world[:, 0] - s_ * m_world[:, 1], s_ * m_world[:, 0] + c * m_world[:, 1],
                                    m_world[:, 2]])
         log.mag = qt.rotate_inverse(q, m_world)
+    if gnss_rate > 0:
+        log.vel = gnss_velocity(log, gnss_rate, gnss_noise, gnss_wander, gnss_wander_tau, rng)
     log.meta["flight"] = cfg
     return log
+
+
+def gnss_velocity(log, rate, noise, wander, wander_tau, rng):
+    """A GNSS velocity aid for ``log`` (NED, m/s, (N, 3), NaN between fixes): a fix every ``1/rate`` s on the
+    nearest sample, the true velocity plus white noise ``noise`` and an OU error (``wander`` m/s, ``wander_tau``
+    s) per axis.  The true velocity is ``log.truth["velocity"]``, or the integral of ``truth["lin_acc"]``
+    (trapezoidal, from rest)."""
+    t = log.t
+    v_true = log.truth.get("velocity")
+    if v_true is None:
+        a = log.truth["lin_acc"]
+        steps = 0.5 * (a[1:] + a[:-1]) * np.diff(t)[:, None]
+        v_true = np.vstack([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
+        log.truth["velocity"] = v_true
+    fix = np.flatnonzero(np.diff(np.floor((t - t[0]) * rate + 1e-9), prepend=-1.0) > 0)
+    err = np.empty((len(fix), 3))
+    e = wander * rng.standard_normal(3)
+    for j in range(len(fix)):
+        if j:
+            phi = np.exp(-(t[fix[j]] - t[fix[j - 1]]) / wander_tau)
+            e = phi * e + wander * np.sqrt(1.0 - phi**2) * rng.standard_normal(3)
+        err[j] = e
+    vel = np.full((len(t), 3), np.nan)
+    vel[fix] = v_true[fix] + err + noise * rng.standard_normal((len(fix), 3))
+    return vel

@@ -21,8 +21,9 @@ def flight():
     return simulate_flight(HandheldConfig(duration=30.0, initial_rest=2.0), rng=7)
 
 
-#: the error state without the velocity clone v_c (6:9), which equals v right after each update
-NO_CLONE = np.r_[0:6, 9:33]
+#: the error state without the velocity clone v_c (6:9), which equals v right after each update, and the
+#: reference field's heading error (24), which has no variance without a velocity aid
+NO_CLONE = np.r_[0:6, 9:24, 25:34]
 
 
 def _start(log, rng=3):
@@ -94,7 +95,7 @@ def test_filterpy_vocabulary_and_saver(flight):
     log = flight.slice(0, 300)
     ekf = GyroCalEKF(_start(log), rate=100.0, mag_ref=MAG_REF)
     assert isinstance(ekf, ExtendedKalmanFilter)
-    assert (ekf.dim_x, ekf.dim_z, ekf.dim_u) == (33, 3, 3)
+    assert (ekf.dim_x, ekf.dim_z, ekf.dim_u) == (34, 3, 3)
     # leave out the last update's arrays, the state dict, mag_ref (None during the start-up) and filterpy's
     # ``likelihood`` (GyroCalEKF does not keep it)
     saver = Saver(ekf, skip_private=True, ignore=("y", "z", "S", "SI", "K", "R", "state", "mag_ref", "likelihood", "start_turn"))
@@ -118,14 +119,15 @@ def test_filterpy_vocabulary_and_saver(flight):
             np.testing.assert_allclose(ekf.P_post, ekf.P, atol=1e-15)
     assert checked >= 25
     saver.to_array()
-    assert saver.x.shape == (len(log), 33, 1) and saver.P.shape == (len(log), 33, 33)
-    # x is the nominal state [rotation vector of q, v, v_c, vec(D), b, ba]
+    assert saver.x.shape == (len(log), 34, 1) and saver.P.shape == (len(log), 34, 34)
+    # x is the nominal state [rotation vector of q, v, v_c, vec(D), b, ba, psi_ref, vec(E)]
     np.testing.assert_allclose(ekf.x[:3, 0], qt.to_rotvec(ekf.q), atol=1e-12)
     np.testing.assert_allclose(ekf.x[3:6, 0], ekf.velocity)
     np.testing.assert_allclose(ekf.x[9:18, 0], ekf.D.ravel())
     np.testing.assert_allclose(ekf.x[18:21, 0], ekf.b)
     np.testing.assert_allclose(ekf.x[21:24, 0], ekf.acc_bias)
-    np.testing.assert_array_equal(ekf.x[24:, 0], 0.0)  # E: a consider state, nominally zero
+    assert ekf.x[24, 0] == np.arctan2(ekf.mag_ref[1], ekf.mag_ref[0])  # the reference field's heading
+    np.testing.assert_array_equal(ekf.x[25:, 0], 0.0)  # E: a consider state, nominally zero
     assert saver.calibration[-1].covariance.shape == (12, 12)
     np.testing.assert_allclose(saver.calibration[-1].covariance, ekf.P[9:21, 9:21])
     np.testing.assert_allclose(ekf.attitude_std, np.sqrt(np.diag(ekf.P)[:3]))

@@ -110,7 +110,7 @@ def test_state_round_trip_in_a_fresh_process(round_trips, name):
 
 def test_state_is_plain_json_and_complete(flight):
     """``state`` is a dict of numbers, strings and lists (json round trip unchanged) with the configuration and
-    every field of the kernel state but the last interval's outcome; P is 33 x 33."""
+    every field of the kernel state but the last interval's outcome; P is 34 x 34."""
     ekf = GyroCalEKF(None, NOISE, rate=RATE, mag_ref=MAG_REF)
     ekf.run(flight.slice(0, 500))
     st = ekf.state
@@ -118,7 +118,7 @@ def test_state_is_plain_json_and_complete(flight):
     assert {"version", "unit", "rate", "noise", "options", "q", "v", "v_c", "D", "M", "b", "ba", "P", "mag_ref",
             "n_samples"} <= set(st)
     assert not {"last_acc_y", "last_flags", "last_S"} & set(st)
-    assert np.shape(st["P"]) == (33, 33) and np.shape(st["D"]) == (9,) and st["rate"] == RATE
+    assert np.shape(st["P"]) == (34, 34) and np.shape(st["D"]) == (9,) and st["rate"] == RATE
     assert st["noise"] == NOISE.to_dict() and st["options"]["mag_ref"] == list(MAG_REF)
 
 
@@ -137,9 +137,9 @@ def _bad_states(good):
         (edit(lambda st: st.pop("P")), "state: missing key(s) P"),
         (edit(lambda st: (st.pop("q"), st.pop("b"))), "state: missing key(s) b, q"),
         (edit(lambda st: st.update(extra=1)), "state: unknown key(s) extra"),
-        (edit(lambda st: st.update(version=99)), "state: version 99 is not 6"),
+        (edit(lambda st: st.update(version=99)), "state: version 99 is not 7"),
         (edit(lambda st: st.update(D=[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])), "state['D']: 6 numbers, expected 9"),
-        (edit(lambda st: st.update(P=np.eye(20).tolist())), "state['P']: 400 numbers, expected 1089"),
+        (edit(lambda st: st.update(P=np.eye(20).tolist())), "state['P']: 400 numbers, expected 1156"),
         (edit(lambda st: st.update(q="north")), "state['q']: not numbers"),
         (edit(lambda st: st["b"].__setitem__(1, math.nan)), "state['b']: not finite (NaN or inf)"),
         (edit(lambda st: st["v"].__setitem__(0, math.inf)), "state['v']: not finite (NaN or inf)"),

@@ -53,6 +53,9 @@ def add_arguments(p):
     p.add_argument("--mag-ref", default=None, metavar="N,E,D",
                    help="reference field in NED, magnetometer unit (default: the start-up field, "
                         "heading = magnetic north)")
+    p.add_argument("--declination", type=float, default=None, metavar="DEG",
+                   help="magnetic declination at the log's place, degrees east (World Magnetic Model); used with a "
+                        "velocity aid (CSV vn,ve,vd), whose frame is true north (default: estimated)")
     p.add_argument("--update-rate", type=float, default=10.0,
                    help="accelerometer/magnetometer update rate, Hz (samples in between are averaged; default 10)")
     p.add_argument("--gyro-noise", type=float, default=None,
@@ -183,7 +186,8 @@ def run(args):
     mag = log.mag if args.mag != "off" else None
     ekf = GyroCalEKF(start, noise, rate=log.rate, update_rate=args.update_rate,
                      mag_mode=args.mag if mag is not None else "off",
-                     mag_ref=tuple(_parse_ref(args.mag_ref)) if args.mag_ref else None)
+                     mag_ref=tuple(_parse_ref(args.mag_ref)) if args.mag_ref else None,
+                     declination=getattr(args, "declination", None))
     res = ekf.run(log)
     if not res["acc_used"].any():
         raise UnobservableError(f"{args.log}: no accelerometer update: the log is shorter than one update "
@@ -206,7 +210,11 @@ def run(args):
         # the accelerometer's bias as the filter estimated it, m/s^2, body frame (it reads f + bias)
         "acc_bias": np.asarray(ekf.acc_bias, dtype=float).tolist(),
         "acc_bias_std": np.asarray(res["acc_bias_std"][-1], dtype=float).tolist(),
+        "vel_aid_updates": counts["vel"],
     })
+    if ekf.declination is not None:
+        # with a velocity aid the world frame is true north and the field's heading is the declination
+        cal.diagnostics["declination_deg"], cal.diagnostics["declination_std_deg"] = ekf.declination
     cal.unit = start.unit
     label = "EKF"
     if args.smoother:
@@ -253,7 +261,11 @@ def run(args):
         print(f"filtered {len(log)} samples ({log.duration:.1f} s at {log.mean_rate:.1f} Hz); accelerometer updates "
               f"{counts['acc']} ({counts['acc_downweighted']} down-weighted), rests {counts['rest']}"
               + (f"; magnetometer ({ekf.options.mag_mode}) {counts['mag']} used, {counts['mag_rejected']} "
-                 f"disturbed" if mag is not None else ""))
+                 f"disturbed" if mag is not None else "")
+              + (f"; velocity aid {counts['vel']} used ({counts['vel_downweighted']} down-weighted)"
+                 + (f", declination {cal.diagnostics['declination_deg']:.1f} +- "
+                    f"{cal.diagnostics['declination_std_deg']:.1f} deg" if "declination_deg" in cal.diagnostics else "")
+                 if counts["vel"] else ""))
         print("\n".join(summary(cal).splitlines()[1:]))
         weak = [n for n, r in zip(PARAMETER_NAMES, shrink) if r > 0.9]
         if weak:
@@ -294,6 +306,11 @@ def _auto_profile(args, log, init):
 
     if args.profile != "auto":
         return args.profile, {"given": True}
+    if log.has_vel:
+        if not args.quiet:
+            print("profile: vehicle (the log has a velocity aid: it measures the velocity that the hand-held "
+                  "profile's prior would bound)")
+        return "vehicle", {"velocity_aid": True}
     if log.meta.get("format") == "ulog":
         if not args.quiet:
             print("profile: vehicle (a PX4 ULog; --profile handheld if it was carried by hand)")
