@@ -283,3 +283,41 @@ def test_a_csv_with_another_extension_is_still_csv(tmp_path):
     z.write_bytes(b"PK\x03\x04" + b"\x00" * 40)  # a zip named .csv is read (and refused) as CSV, not as npz
     with pytest.raises(InputError, match="zipped.csv: not a text CSV file"):
         read_log(z)
+
+
+def test_ulog_gnss_velocity_on_the_imu_rows(monkeypatch):
+    """PX4's GNSS velocity (sensor_gps) becomes the velocity aid: each valid 3-D fix on the sensor_combined row
+    nearest its measurement time (timestamp_sample less EKF2_GPS_DELAY), NaN elsewhere; a 2-D fix or one whose
+    vel_ned_valid is false is left out.  The sample logs have no GNSS topic: one is added to the real log, at
+    5 Hz, with known values."""
+    import types
+
+    import pyulog
+
+    real = pyulog.ULog
+    plain = quiet_read(ULOG)
+    t_us = np.arange(plain.t[0] + 0.5, plain.t[-1] - 0.5, 0.2) * 1e6
+    vel = np.column_stack([np.arange(len(t_us)), -np.arange(len(t_us)), np.full(len(t_us), 0.5)]) * 0.1
+    fix = np.where(np.arange(len(t_us)) % 4 == 3, 2, 3)  # every fourth a 2-D fix
+    valid = np.arange(len(t_us)) % 5 != 4  # every fifth not valid
+
+    def with_gps(path, *args, **kwargs):
+        ulog = real(path, *args, **kwargs)
+        data = {"timestamp": (t_us + 150e3).astype(np.uint64), "timestamp_sample": (t_us + 20e3).astype(np.uint64),
+                "vel_n_m_s": vel[:, 0], "vel_e_m_s": vel[:, 1], "vel_d_m_s": vel[:, 2],
+                "vel_ned_valid": valid.astype(np.uint8), "fix_type": fix.astype(np.uint8)}
+        ulog.data_list.append(types.SimpleNamespace(name="sensor_gps", multi_id=0, data=data))
+        ulog.initial_parameters["EKF2_GPS_DELAY"] = 20.0
+        return ulog
+
+    monkeypatch.setattr(pyulog, "ULog", with_gps)
+    log = quiet_read(ULOG)
+    assert log.meta["gnss_source"] == "sensor_gps" and log.meta["gnss_delay_s"] == pytest.approx(0.02)
+    assert log.units["vel"] == "m/s"
+    keep = (fix >= 3) & valid
+    rows = np.flatnonzero(np.all(np.isfinite(log.vel), axis=1))
+    assert len(rows) == keep.sum()
+    np.testing.assert_allclose(log.vel[rows], vel[keep])
+    nearest = np.abs(log.t[None, :] - t_us[keep, None] * 1e-6).argmin(axis=1)
+    np.testing.assert_array_equal(rows, nearest)
+    assert plain.vel is None and plain.meta["gnss_source"] == "none"

@@ -10,6 +10,11 @@ What is read:
 * magnetometer [Gauss]: ``magnetometer_ga[0..2]`` of the same topic (older logs), otherwise the topic
   ``sensor_mag`` (``x, y, z``) or ``vehicle_magnetometer`` (``magnetometer_ga[0..2]``), linearly interpolated
   onto the ``sensor_combined`` time stamps.
+* velocity aid [m/s, NED]: ``sensor_gps`` (or, in older logs, ``vehicle_gps_position``) ``vel_n_m_s``,
+  ``vel_e_m_s``, ``vel_d_m_s`` where ``vel_ned_valid`` and ``fix_type`` >= 3 (a 3-D fix), each fix on the nearest
+  ``sensor_combined`` row (``log.vel``, NaN elsewhere) at its measurement time: ``timestamp_sample`` when the
+  log has it, else ``timestamp``, minus the ``EKF2_GPS_DELAY`` parameter (ms; PX4's own receiver-latency
+  compensation, 110 ms by default) when the log has it; ``log.meta["gnss_source"]``, ``["gnss_delay_s"]``.
 * ``log.meta["px4_parameters"]``: the log's initial ``CAL_*`` and ``SENS_BOARD_*`` parameters;
   ``log.meta["px4_gyro_calibration"]``: the primary gyro's ``{"id", "instance", "offset" [rad/s],
   "scale"}`` (PX4 applies ``corrected = (raw - offset) * scale``).
@@ -60,6 +65,34 @@ def _magnetometer(ulog, sc, idx, t, multi_id):
         tm, v = tm[order], v[order]
         return np.column_stack([np.interp(t, tm, v[:, i]) for i in range(3)]), f"{topic} (interpolated)"
     return None, "none"
+
+
+def _gnss_velocity(ulog, t):
+    """(vel (N, 3) m/s NED on the rows of ``t``, NaN without a fix, or None; source; delay s) from the GNSS
+    topic of ``ulog`` (module docstring)."""
+    delay = float(ulog.initial_parameters.get("EKF2_GPS_DELAY", 0.0)) * 1e-3
+    for topic in ("sensor_gps", "vehicle_gps_position"):
+        d = _dataset(ulog, topic, 0)
+        keys = ("vel_n_m_s", "vel_e_m_s", "vel_d_m_s")
+        if d is None or not all(k in d.data for k in keys) or len(d.data["timestamp"]) == 0:
+            continue
+        v = np.column_stack([np.asarray(d.data[k], dtype=float) for k in keys])
+        stamp = np.asarray(d.data.get("timestamp_sample", d.data["timestamp"]), dtype=float)
+        stamp = np.where(stamp > 0, stamp, np.asarray(d.data["timestamp"], dtype=float))
+        tf = stamp * 1e-6 - delay
+        ok = np.all(np.isfinite(v), axis=1) & (tf >= t[0]) & (tf <= t[-1])
+        if "vel_ned_valid" in d.data:
+            ok &= np.asarray(d.data["vel_ned_valid"]) != 0
+        if "fix_type" in d.data:
+            ok &= np.asarray(d.data["fix_type"]) >= 3
+        if not ok.any():
+            return None, f"{topic} (no valid 3-D fix)", delay
+        rows = np.clip(np.searchsorted(t, tf[ok]), 1, len(t) - 1)
+        rows = np.where(np.abs(t[rows - 1] - tf[ok]) <= np.abs(t[rows] - tf[ok]), rows - 1, rows)
+        vel = np.full((len(t), 3), np.nan)
+        vel[rows] = v[ok]  # in time order: a later fix on the same row wins
+        return vel, topic, delay
+    return None, "none", delay
 
 
 def _gyro_calibration(params):
@@ -127,6 +160,8 @@ def read_ulog(path, multi_id=0, max_gap=None):
         ta = np.asarray(att.data["timestamp"], dtype=float) * 1e-6
         qa = np.column_stack([att.data[f"q[{i}]"] for i in range(4)]).astype(float)
         meta["px4_attitude"] = {"t": ta, "quat": qa, "frame": "body(FRD)->NED, scalar first; PX4's estimate"}
-    log = ImuLog(t, gyro, acc, mag, units={"gyro": "rad/s", "acc": "m/s^2", "mag": "Gauss"}, meta=meta)
+    vel, meta["gnss_source"], meta["gnss_delay_s"] = _gnss_velocity(ulog, t)
+    log = ImuLog(t, gyro, acc, mag, units={"gyro": "rad/s", "acc": "m/s^2", "mag": "Gauss",
+                                           **({"vel": "m/s"} if vel is not None else {})}, meta=meta, vel=vel)
     log.meta["validation"] = log.validate(max_gap=max_gap, source=name)
     return log

@@ -1,0 +1,147 @@
+"""A velocity aid (GNSS velocity, NED m/s): the CSV's ``vn,ve,vd`` columns, the EKF's and the smoother's velocity
+measurement, the declination the aid's true-north frame needs, on simulated multicopter flights.
+
+A multicopter's specific force is thrust along its body z, so without an aid its tilt is known only as far as
+the velocity prior bounds the velocity, and D's roll and pitch columns stay at their prior (bench/ekf_flights.py
+--kinds drone); with the aid the tilt is observable at every time and D's diagonal is learnt.
+"""
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from estimator.config import NoiseConfig
+from estimator.ekf import GyroCalEKF
+from estimator.preintegration import aid_at_knots, knot_indices
+from gyrocal import cli
+from gyrocal.csvlog import read_csv
+from initcal import GyroCalibration
+from initcal.errors import InputError
+from initcal.units import G
+from sim.benchmark import write_log_csv
+from sim.flight import offset_calibration, simulate_flight
+from sim.motion import DroneConfig
+from sim.sensors import FIELD_NED
+
+DECLINATION = float(np.degrees(np.arctan2(FIELD_NED[1], FIELD_NED[0])))  # 4.1 deg east
+START = GyroCalibration(np.eye(3), np.zeros(3), np.diag([0.015**2] * 9 + [0.01**2] * 3), method="start")
+
+
+def _flight(seed, minutes=3.0, gnss=5.0):
+    rng = np.random.default_rng([seed, 1])
+    truth = offset_calibration(rng)
+    return simulate_flight(DroneConfig(duration=60.0 * minutes), truth=truth, rng=rng, acc_bias=0.05,
+                           acc_scale=0.003, gnss_rate=gnss)
+
+
+@pytest.fixture(scope="module")
+def flight():
+    return _flight(0)
+
+
+def _run(log, **options):
+    ekf = GyroCalEKF(START, NoiseConfig.vehicle(), rate=log.rate, **options)
+    res = ekf.run(log)
+    return ekf, res
+
+
+def test_aid_carried_to_the_knot_is_the_true_velocity(flight):
+    """aid_at_knots through the true attitude and the true specific force reproduces the true velocity at the
+    knots (the carry over the samples after a fix is the accelerometer's velocity increment)."""
+    log = flight
+    t, q, v = log.t, log.truth["quat"], log.truth["velocity"]
+    f_true = log.acc - log.meta["true_acc_bias"]  # noise left in: 0.05 m/s^2 over <= 0.1 s
+    vel = np.full_like(v, np.nan)
+    fix = np.arange(3, len(t), 20)  # 5 Hz, off the knots
+    vel[fix] = v[fix]
+    knots, _ = knot_indices(t, 0.1)
+    v_ref, has = aid_at_knots(t, q, np.linalg.solve(log.meta["true_acc_matrix"], f_true.T).T, vel, knots, G)
+    assert 0.45 < has.mean() < 0.55  # one fix every other knot interval
+    err = np.abs(v_ref[has] - v[knots[1:][has]])
+    assert err.max() < 0.02, err.max()  # m/s (the noise's and the hold's share of 0.1 s)
+
+
+def test_ekf_learns_the_roll_and_pitch_columns_with_the_aid(flight):
+    """Without the aid D_xx and D_yy stay within their 1.5 % prior; with it (the declination given) they are
+    learnt to a few 0.1 %, and the final (D, b) is consistent with the truth (NEES below the 99.9 % bound)."""
+    truth = flight.meta["true_calibration"].matrix
+    no_aid = flight.slice(0, len(flight))
+    no_aid.vel = None
+    e0, _ = _run(no_aid)
+    e1, r1 = _run(flight, declination=DECLINATION)
+    assert r1["vel_used"].sum() > 0.9 * flight.duration * 5.0 / 2.0  # one per 0.1-s interval that has a fix
+    diag0 = np.abs(np.diag(e0.D - truth))
+    diag1 = np.abs(np.diag(e1.D - truth))
+    assert np.all(diag1[:2] < 0.006), diag1  # 0.17 % and 0.39 % on this flight; 1.26 % and 1.24 % without
+    assert np.all(diag1[:2] < 0.5 * diag0[:2]), (diag0, diag1)
+    cal = e1.calibration
+    x = np.concatenate([(e1.D - truth).ravel(), e1.b - flight.truth["gyro_bias"][-1]])
+    assert x @ np.linalg.solve(cal.covariance, x) < chi2.ppf(0.999, 12)
+
+
+def test_ekf_estimates_the_declination(flight):
+    """The aid's frame is true north, the field's is magnetic: with no declination given the filter estimates it
+    (the reference field's heading) and says how well."""
+    ekf, _ = _run(flight)
+    dec, std = ekf.declination
+    assert std < 1.5
+    assert abs(dec - DECLINATION) < max(3 * std, 0.5), (dec, std)
+    no_aid = flight.slice(0, len(flight))
+    no_aid.vel = None
+    assert _run(no_aid)[0].declination is None  # without an aid the world frame's north is the field's
+
+
+def test_csv_velocity_columns(tmp_path, flight):
+    path = tmp_path / "aided.csv"
+    log = flight.slice(0, 500)
+    write_log_csv(path, log)
+    back = read_csv(path)
+    assert back.units["vel"] == "m/s"
+    np.testing.assert_array_equal(np.isnan(back.vel), np.isnan(log.vel))
+    np.testing.assert_allclose(back.vel[~np.isnan(log.vel)], log.vel[~np.isnan(log.vel)], rtol=1e-8)
+    # empty cells are rows without a fix, as nan is
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join([lines[0]] + [ln.replace("nan", "") for ln in lines[1:]]) + "\n")
+    np.testing.assert_array_equal(np.isnan(read_csv(path).vel), np.isnan(log.vel))
+
+
+@pytest.mark.parametrize("cells, message", [
+    ("1.0,,", "row 3: the velocity aid has some components and not others (a row without a fix is empty or NaN "
+              "in all three)"),
+    ("400,0,0", "row 3: velocity aid of 400.0 m/s (more than 350 m/s: not a velocity in m/s)"),
+])
+def test_csv_velocity_bad_rows(tmp_path, cells, message):
+    rows = ["t,gx,gy,gz,ax,ay,az,vn,ve,vd"] + [f"{0.01 * i:.2f},0,0,0,0,0,-9.81,,," for i in range(20)]
+    rows[2] = rows[2][: rows[2].rindex(",,,")] + "," + cells
+    path = tmp_path / "bad.csv"
+    path.write_text("\n".join(rows) + "\n")
+    with pytest.raises(InputError, match="^" + re.escape(f"{path}: {message}") + "$"):
+        read_csv(path)
+
+
+def test_refine_with_aid_ekf_and_smoother(tmp_path, capsys):
+    """The command on an aided 2-minute flight: auto profile vehicle, the aid used, the declination estimated and
+    reported; the smoother learns D's diagonal as the EKF does (the start is 1-2 % off in every entry)."""
+    log = _flight(1, minutes=2.0)
+    truth = log.meta["true_calibration"].matrix
+    path, init = tmp_path / "aided.csv", tmp_path / "START.json"
+    write_log_csv(path, log)
+    init.write_text(START.to_json())
+    out = {}
+    for name, extra in (("ekf", []), ("smoother", ["--smoother"])):
+        cal = tmp_path / f"{name}.json"
+        assert cli.main(["refine", str(path), "--init", str(init), "--out", str(cal), *extra]) == 0
+        out[name] = json.loads(cal.read_text())
+        text = capsys.readouterr().out
+        assert "profile: vehicle (the log has a velocity aid" in text
+        assert re.search(r"velocity aid \d+ used \(0 down-weighted\), declination", text), text
+    for name, c in out.items():
+        diag = c["gyro"]["diagnostics"]
+        assert diag["vel_aid_updates"] > 500 and diag["profile"] == "vehicle"
+        assert abs(diag["declination_deg"] - DECLINATION) < max(3 * diag["declination_std_deg"], 0.5)
+        err = np.abs(np.diag(np.array(c["gyro"]["matrix"]) - truth))
+        assert np.all(err[:2] < 0.005), (name, err)
