@@ -27,7 +27,8 @@ Per flight and filter: ``|D - D_true|_F`` at the start (``|I - D_true|_F``) and 
 ratio start/end (target >= 3 in 10 minutes; a ratio below 1 is a run that ended further from the truth than it
 started, target none), the attitude RMSE over the whole flight (total and inclination, degrees, BROAD's metric,
 :func:`sim.benchmark.attitude_errors`; the command's heading refers to magnetic north, so the truth is turned
-by the field's declination, ``atan2(E, N)`` of FIELD_NED = 4.1 deg, before comparing), and the NEES of the
+by the field's declination, ``atan2(E, N)`` of FIELD_NED = 4.1 deg, before comparing, except with ``--gnss``, whose
+frame is true north), and the NEES of the
 final (D, b) against the truth (b at the end of the flight) with CAL2.json's 12 x 12 covariance: the mean over
 N flights has the two-sided 95 % band ``chi2.ppf(0.025 / 0.975, 12 N) / N``.
 
@@ -83,13 +84,15 @@ class FilterResult:
 
 
 def score(run, log, d0):
-    """Score a :class:`sim.benchmark.RefineRun` against the flight's truth; d0 = |I - D_true|_F."""
+    """Score a :class:`sim.benchmark.RefineRun` against the flight's truth; d0 = |I - D_true|_F.  The command's
+    world frame is magnetic north, or true north when the log has a velocity aid (its frame)."""
     if run.exit != 0 or run.quat is None:
         return FilterResult(run.exit, *(np.nan,) * 5, run.seconds, run.message)
     truth = log.meta["true_calibration"]
     b_end = log.truth["gyro_bias"][-1]
     d1 = float(np.linalg.norm(run.matrix - truth.matrix))
-    total, _, incl = attitude_errors(run.quat, qt.multiply(Q_MAG_NED, log.truth["quat"]))
+    world = log.truth["quat"] if log.has_vel else qt.multiply(Q_MAG_NED, log.truth["quat"])
+    total, _, incl = attitude_errors(run.quat, world)
     nees = calibration_nees(run.matrix, run.bias, run.covariance, truth.matrix, b_end)
     return FilterResult(0, d1, d0 / d1, total, incl, nees, run.seconds)
 
