@@ -218,6 +218,63 @@ else:
     plt.tight_layout(); plt.show()
 
 # %% [markdown]
+# ## A multicopter, and a velocity aid
+#
+# A multicopter's specific force is its thrust, along body $z$ whatever the tilt: the accelerometer never shows
+# the tilt, which is known only as far as the velocity prior bounds the velocity (`NoiseConfig.vehicle()`: 6 m/s
+# over 3 s, a weak bound). So D's roll and pitch columns, which only the tilting manoeuvres excite, stay at their
+# prior. A GNSS velocity (`log.vel`, NED m/s; the CSV's `vn,ve,vd`) measures the velocity state directly:
+#
+# $$ y = v_a + \sum_{k>a} \big(R_k (f_k - b_a) + g\big)\,\Delta t_k - v, \qquad H = I_3 \text{ on } v, $$
+#
+# (the interval's last fix, carried to the interval's end by the accelerometer). A tilt error $\delta$ now makes
+# the velocity drift by $g\,\delta$ per second against a measured one, at every time. The aid's frame is true
+# north, the field's magnetic north: the field's heading (the declination) becomes a state, opened when the
+# first fix arrives; given (`EKFOptions.declination`, `refine --declination`), it is known to the World
+# Magnetic Model's 0.5°. On small tilts an unknown declination is confounded with the gyro's misalignment about
+# its $z$ axis (both turn the tilt by the tilt times the angle), so $D_{xy} - D_{yx}$ is then not learnt.
+
+# %%
+from estimator import NoiseConfig
+from sim.flight import simulate_flight
+from sim.motion import DroneConfig
+from sim.sensors import FIELD_NED
+
+rng_d = np.random.default_rng(11)
+truth_d = offset_calibration(rng_d)
+dlog = simulate_flight(DroneConfig(duration=600.0 if FULL else 180.0), truth=truth_d, rng=rng_d, acc_bias=0.05,
+                       acc_scale=0.003, gnss_rate=5.0)
+start_d = GyroCalibration(np.eye(3), np.zeros(3), np.diag([0.015**2] * 9 + [0.01**2] * 3), method="start")
+declination = float(np.degrees(np.arctan2(FIELD_NED[1], FIELD_NED[0])))
+runs = {}
+for name, vel, opts in (("no aid", None, {}), ("GNSS, declination estimated", dlog.vel, {}),
+                        ("GNSS, declination given", dlog.vel, {"declination": declination})):
+    lg = dlog.slice(0, len(dlog))
+    lg.vel = vel
+    f = GyroCalEKF(start_d, NoiseConfig.vehicle(), rate=lg.rate, **opts)
+    runs[name] = (f, f.run(lg))
+print(f"{dlog.duration / 60:.0f}-min multicopter flight, true D 1-2 % off I, start D = I (sigma 1.5 %)")
+print(f"{'':30s} |D - D_true|   D_xx, D_yy, D_zz error (sigma) %      declination deg")
+d0_d = np.linalg.norm(np.eye(3) - truth_d.matrix)
+for name, (f, r) in runs.items():
+    e, sd = np.diag(f.D - truth_d.matrix), np.sqrt(np.diag(f.calibration.covariance)[[0, 4, 8]])
+    dec = f.declination
+    print(f"{name:30s} {d0_d:.4f} -> {np.linalg.norm(f.D - truth_d.matrix):.4f}   "
+          + ", ".join(f"{100 * a:+.2f} ({100 * b:.2f})" for a, b in zip(e, sd))
+          + ("" if dec is None else f"   {dec[0]:.1f} +- {dec[1]:.1f} (true {declination:.1f})"))
+
+fig, axes = plt.subplots(1, 2, figsize=(11, 3.5))
+for ax, (i, j) in zip(axes, ((0, 0), (1, 1))):
+    for k, (name, (f, r)) in enumerate(runs.items()):
+        err = 100 * (r["D"][:, i, j] - truth_d.matrix[i, j])
+        ax.plot(r["t"], err, color=f"C{k}", label=name)
+        ax.fill_between(r["t"], err - 300 * r["D_std"][:, i, j], err + 300 * r["D_std"][:, i, j], color=f"C{k}",
+                        alpha=0.12)
+    ax.axhline(0, color="k", lw=0.5); ax.set_xlabel("t, s"); ax.set_ylabel("%")
+    ax.set_title(f"D_{'xyz'[i]}{'xyz'[j]} error, +-3 sigma"); ax.legend(fontsize=8)
+plt.tight_layout(); plt.show()
+
+# %% [markdown]
 # ## Check
 #
 # Simulation: the D error falls at least threefold (twofold at the small size's 3 minutes), the bias error
@@ -231,6 +288,11 @@ assert np.all(np.abs(c["z_final"]) < 3.5), c["z_final"]
 att = attitude_errors(res["quat"], log.truth["quat"])[0]
 assert np.percentile(att[len(att) // 2:], 99) < 2.5
 assert 6.0 < nees.mean() < hi99, (nees.mean(), hi99)
+# the multicopter: the aid learns D_xx and D_yy (to half the unaided error or better) and the declination
+diag_err = {n: np.abs(np.diag(f.D - truth_d.matrix)) for n, (f, _) in runs.items()}
+assert np.all(diag_err["GNSS, declination given"][:2] < 0.5 * diag_err["no aid"][:2]), diag_err
+dec_est = runs["GNSS, declination estimated"][0].declination
+assert abs(dec_est[0] - declination) < max(3 * dec_est[1], 0.5), dec_est
 msg = ""
 if broad_ok:
     assert bres["acc_used"].sum() > 0.9 * bres["update"].sum()
