@@ -369,6 +369,47 @@ def thrust_borne_ratio(t, omega, acc, block_s=1.0, min_tilt_deg=10.0):
     return float(np.median(a_ang[sel] / p_ang[sel])), int(sel.sum())
 
 
+def velocity_aid_lag(t, quat, acc, vel, gravity=9.80665, max_lag=0.5, step=0.005):
+    """How late a velocity aid's time stamps are against the IMU's, s (positive: the aid's velocity at a stamp was
+    valid that long before it, a receiver's latency), from the aid's velocity changes against the accelerometer's.
+
+    Between consecutive fixes ``j``, ``j+1`` (``vel`` (N, 3) NED m/s, NaN rows without one) the velocity change
+    is the integral of the world-frame specific force plus gravity, ``R(q) f + g_ned`` (``quat`` (N, 4) body->NED,
+    an estimate such as the EKF's; ``acc`` (N, 3) m/s^2, bias-corrected), over ``[t_j - lag, t_{j+1} - lag]``; the
+    lag on a grid of ``step`` within +-``max_lag`` that fits best.  Its 1-sigma is the misfit over the
+    sensitivity ``sqrt(sum_j |a(t_{j+1}) - a(t_j)|^2)`` (``a`` the world-frame acceleration: a lag shows only
+    where the acceleration changes).  Returns ``(lag s, its 1-sigma s, rms misfit per component at that lag and
+    at 0, m/s, number of fix pairs)``; lag NaN when fewer than 20 pairs."""
+    t = np.asarray(t, dtype=float)
+    vel = np.asarray(vel, dtype=float)
+    fix = np.flatnonzero(np.all(np.isfinite(vel), axis=1))
+    if len(fix) < 21:
+        return float("nan"), float("nan"), float("nan"), float("nan"), max(len(fix) - 1, 0)
+    aw = qt.rotate(np.asarray(quat, dtype=float), np.nan_to_num(np.asarray(acc, dtype=float)))
+    aw[:, 2] += gravity
+    # the integral of a sample-and-hold specific force (sample i holds over (t[i-1], t[i]]), as a function of time
+    cum = np.concatenate([[np.zeros(3)], np.cumsum(aw[1:] * np.diff(t)[:, None], axis=0)])
+    dv = np.diff(vel[fix], axis=0)
+    t0, t1 = t[fix[:-1]], t[fix[1:]]
+    inside = (t0 - max_lag >= t[0]) & (t1 + max_lag <= t[-1])
+    dv, t0, t1 = dv[inside], t0[inside], t1[inside]
+    if len(dv) < 20:
+        return float("nan"), float("nan"), float("nan"), float("nan"), int(len(dv))
+
+    def misfit(lag):
+        a = np.column_stack([np.interp(t1 - lag, t, cum[:, i]) - np.interp(t0 - lag, t, cum[:, i]) for i in range(3)])
+        return float(np.sqrt(np.mean(np.sum((dv - a) ** 2, axis=1))))
+
+    lags = np.arange(-max_lag, max_lag + 0.5 * step, step)
+    costs = np.array([misfit(x) for x in lags])
+    best = int(np.argmin(costs))
+    lag = float(lags[best])
+    sens = np.column_stack([np.interp(t1 - lag, t, aw[:, i]) - np.interp(t0 - lag, t, aw[:, i]) for i in range(3)])
+    per_component = costs[best] / np.sqrt(3.0)
+    sigma = float(per_component / max(np.sqrt(np.sum(sens**2)), 1e-300))
+    return lag, sigma, float(per_component), misfit(0.0) / np.sqrt(3.0), int(len(dv))
+
+
 def check_calibration_log(log: ImuLog, gyro_unit="rad/s"):
     """All checks of this module, in order (saturation first: a clipped log can also look mis-scaled)."""
     check_saturation(log)

@@ -145,3 +145,26 @@ def test_refine_with_aid_ekf_and_smoother(tmp_path, capsys):
         assert abs(diag["declination_deg"] - DECLINATION) < max(3 * diag["declination_std_deg"], 0.5)
         err = np.abs(np.diag(np.array(c["gyro"]["matrix"]) - truth))
         assert np.all(err[:2] < 0.005), (name, err)
+
+
+def test_refine_reports_a_late_aid_and_takes_its_delay(tmp_path, capsys):
+    """A receiver's latency: the aid's velocity stamped 0.15 s after it was valid.  refine estimates the lag from
+    the aid's velocity changes against the accelerometer's, warns with the option that fixes it, and with
+    --vel-aid-delay the lag left is about zero."""
+    log = _flight(2, minutes=2.0)
+    late = log.vel.copy()
+    late[15:], late[:15] = log.vel[:-15], np.nan  # 0.15 s at 100 Hz
+    log.vel = late
+    path = tmp_path / "late.csv"
+    write_log_csv(path, log)
+    out = tmp_path / "c.json"
+    assert cli.main(["refine", str(path), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    m = re.search(r"the velocity aid lags the IMU by (\S+) \+- (\S+) s .*rerun with --vel-aid-delay (\S+)", err)
+    assert m, err
+    assert abs(float(m.group(1)) - 0.15) < 0.02 and float(m.group(3)) == pytest.approx(float(m.group(1)))
+    assert json.loads(out.read_text())["gyro"]["diagnostics"]["vel_aid_lag_s"] == pytest.approx(float(m.group(1)))
+    assert cli.main(["refine", str(path), "--out", str(out), "--vel-aid-delay", m.group(3)]) == 0
+    assert "velocity aid lags" not in capsys.readouterr().err
+    diag = json.loads(out.read_text())["gyro"]["diagnostics"]
+    assert abs(diag["vel_aid_lag_s"]) < 0.02 and diag["vel_aid_delay_applied_s"] == float(m.group(3))

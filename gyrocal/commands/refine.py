@@ -56,6 +56,9 @@ def add_arguments(p):
     p.add_argument("--declination", type=float, default=None, metavar="DEG",
                    help="magnetic declination at the log's place, degrees east (World Magnetic Model); used with a "
                         "velocity aid (CSV vn,ve,vd), whose frame is true north (default: estimated)")
+    p.add_argument("--vel-aid-delay", type=float, default=0.0, metavar="S",
+                   help="the velocity aid's latency, s: each fix is taken as valid this long before its time stamp "
+                        "(default 0; refine estimates it and warns when it is not)")
     p.add_argument("--update-rate", type=float, default=10.0,
                    help="accelerometer/magnetometer update rate, Hz (samples in between are averaged; default 10)")
     p.add_argument("--gyro-noise", type=float, default=None,
@@ -152,6 +155,9 @@ def run(args):
         raise UnobservableError(f"{args.log}: no accelerometer data: nothing constrains the attitude or the "
                                 f"calibration", parameters=[], reasons=["no accelerometer data"])
     unit = log.units.get("gyro", "rad/s")
+    delay = getattr(args, "vel_aid_delay", 0.0) or 0.0
+    if delay and log.has_vel:
+        log = _delay_aid(log, delay)
     profile, evidence = _auto_profile(args, log, init)
     noise, rest = noise_from_rest(log, base=PROFILES[profile]())
     changes = {k: getattr(args, k) for k in ("gyro_noise", "bias_rw", "matrix_rw", "acc_noise", "mag_noise",
@@ -212,6 +218,8 @@ def run(args):
         "acc_bias_std": np.asarray(res["acc_bias_std"][-1], dtype=float).tolist(),
         "vel_aid_updates": counts["vel"],
     })
+    if log.has_vel:
+        _check_aid_lag(args, log, res, ekf, cal, delay)
     if ekf.declination is not None:
         # with a velocity aid the world frame is true north and the field's heading is the declination
         cal.diagnostics["declination_deg"], cal.diagnostics["declination_std_deg"] = ekf.declination
@@ -286,6 +294,49 @@ def run(args):
         marks.append((time.perf_counter(), time.process_time()))  # report
         _print_timings(marks)
     return 0
+
+
+def _delay_aid(log, delay):
+    """The log with each velocity-aid fix moved to the row nearest ``t - delay`` (s; a later fix on the same row
+    wins); the input log is not changed."""
+    import dataclasses
+
+    import numpy as np
+
+    fix = np.flatnonzero(np.all(np.isfinite(log.vel), axis=1))
+    rows = np.clip(np.searchsorted(log.t, log.t[fix] - delay), 1, len(log.t) - 1)
+    rows = np.where(np.abs(log.t[rows - 1] - (log.t[fix] - delay)) <= np.abs(log.t[rows] - (log.t[fix] - delay)),
+                    rows - 1, rows)
+    keep = (log.t[fix] - delay >= log.t[0]) & (log.t[fix] - delay <= log.t[-1])
+    vel = np.full_like(log.vel, np.nan)
+    vel[rows[keep]] = log.vel[fix[keep]]
+    return dataclasses.replace(log, vel=vel)
+
+
+#: s; a velocity aid whose estimated lag exceeds this (and 3 sigma) is reported
+_AID_LAG_WARN = 0.03
+
+
+def _check_aid_lag(args, log, res, ekf, cal, delay):
+    """The velocity aid's lag against the IMU, through the filter's attitude (:func:`gyrocal.checks.
+    velocity_aid_lag`), into CAL2.json's diagnostics; a warning when it is not zero: a late aid's velocity
+    changes look like tilt errors during every acceleration."""
+    import sys
+
+    import numpy as np
+
+    from ..checks import velocity_aid_lag
+
+    lag, sigma, fit, fit0, pairs = velocity_aid_lag(log.t, res["quat"], log.acc - np.asarray(ekf.acc_bias), log.vel,
+                                                    ekf.noise.gravity)
+    cal.diagnostics["vel_aid_lag_s"] = None if not np.isfinite(lag) else lag
+    cal.diagnostics["vel_aid_lag_std_s"] = None if not np.isfinite(sigma) else sigma
+    cal.diagnostics["vel_aid_delay_applied_s"] = delay
+    if np.isfinite(lag) and abs(lag) > max(_AID_LAG_WARN, 3 * sigma) and not args.quiet:
+        print(f"gyrocal: warning: {args.log}: the velocity aid lags the IMU by {lag:.3f} +- {sigma:.3f} s (its "
+              f"velocity changes follow the accelerometer's that much {'later' if lag > 0 else 'earlier'}; misfit "
+              f"{fit0:.3f} m/s at 0, {fit:.3f} at the lag): its t must be when it was valid; rerun with "
+              f"--vel-aid-delay {delay + lag:.3f}", file=sys.stderr)
 
 
 #: thrust_borne_ratio below which ``--profile auto`` takes a log for a thrust-borne vehicle's, over at least
