@@ -74,7 +74,12 @@ Per update interval of length ``T`` (:func:`close_interval`):
 
   The tilt part of ``H`` is real (a tilt error moves the field's projected heading) but its gain is zeroed
   (a Schmidt consider update; the Joseph form keeps ``P`` the covariance of that estimator), so the field never
-  tilts the attitude.  Mode field: ``y = m_w - m_ref``, ``H_eps = [m_ref]x``.
+  tilts the attitude.  Mode field: ``y = m_w - m_ref``, ``H_eps = [m_ref]x``.  The reference's heading error
+  ``dpsi`` enters with ``H_dpsi = 1`` (heading) or ``e_3 x m_ref`` (field); its variance is zero until a velocity
+  aid arrives, whose frame is true north: then the attitude's heading and the reference's are off by the same
+  declination (variance ``declination_std^2`` added to both, fully correlated), and a given declination
+  (``EKFOptions.declination``) turns the world frame by it at once.  A new reference field accepted later
+  inherits the attitude's heading error (``dpsi = eps_z``).
   A field is *disturbed* when its norm or dip leaves the reference's by ``mag_norm_th`` (relative) or
   ``mag_dip_th`` (the interval's mean, or more than ``mag_bad_share`` of its samples each; an interval that
   passes is used with the mean of its passing samples, so a lone spike does not enter it); it is then not
