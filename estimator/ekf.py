@@ -452,12 +452,16 @@ class GyroCalEKF(ExtendedKalmanFilter):
         core.predict(self._s, self._p, g[0], g[1], g[2], dt)
         self._last_dt = dt
 
-    def accumulate(self, acc=None, mag=None):
-        """Add an accelerometer (m/s^2) and/or magnetometer sample (body frame) to the open update interval."""
+    def accumulate(self, acc=None, mag=None, vel=None):
+        """Add an accelerometer (m/s^2) and/or magnetometer sample (body frame) to the open update interval, and
+        a velocity aid's sample (NED, m/s, valid now; the interval's last is used) when ``vel`` is given."""
         a, has_a, m, has_m = self._measurements(acc, mag)
-        if not (has_a or has_m):
-            return
-        core.accumulate(self._s, self._p, a, has_a, m, has_m, self._last_dt)
+        if has_a or has_m:
+            core.accumulate(self._s, self._p, a, has_a, m, has_m, self._last_dt)
+        if vel is not None:
+            v = self._vec(vel, "vel")
+            if np.all(np.isfinite(v)):
+                core.aid_velocity(self._s, self._p, float(v[0]), float(v[1]), float(v[2]))
 
     def update(self, z=None, *args, **kwargs):
         """Close the open update interval now: covariance prediction, velocity, accelerometer, rest and

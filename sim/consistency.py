@@ -62,17 +62,19 @@ def sample_steps(t):
 
 def step_through(ekf, log):
     """Feed ``log`` to ``ekf.step`` sample by sample, as :meth:`GyroCalEKF.run` reads it (each sample's dt from
-    the time stamps, :func:`sample_steps`; an accelerometer or magnetometer row with a NaN is passed as None:
-    no reading).  Returns a dict of the per-sample ``quat`` (N, 4), ``D`` (N, 3, 3), ``b`` (N, 3), ``v`` (N, 3)
+    the time stamps, :func:`sample_steps`; an accelerometer, magnetometer or velocity-aid row with a NaN is passed
+    as None: no reading).  Returns a dict of the per-sample ``quat`` (N, 4), ``D`` (N, 3, 3), ``b`` (N, 3), ``v`` (N, 3)
     and ``flags`` (N,) after each sample."""
     n = len(log)
     out = {"quat": np.empty((n, 4)), "D": np.empty((n, 3, 3)), "b": np.empty((n, 3)), "v": np.empty((n, 3)),
            "flags": np.zeros(n, dtype=np.int64)}
     acc_ok = np.all(np.isfinite(log.acc), axis=1)
     mag_ok = np.zeros(n, bool) if log.mag is None else np.all(np.isfinite(log.mag), axis=1)
+    vel = getattr(log, "vel", None)
+    vel_ok = np.zeros(n, bool) if vel is None else np.all(np.isfinite(vel), axis=1)
     for k, dt in enumerate(sample_steps(log.t)):
         out["flags"][k] = ekf.step(log.gyro[k], log.acc[k] if acc_ok[k] else None,
-                                   log.mag[k] if mag_ok[k] else None, dt=dt)
+                                   log.mag[k] if mag_ok[k] else None, dt=dt, vel=vel[k] if vel_ok[k] else None)
         out["quat"][k], out["D"][k], out["b"][k], out["v"][k] = ekf.q, ekf.D, ekf.b, ekf.velocity
         if out["flags"][k] & core.F_LEVEL:  # as run does: the start-up rows turned onto NED
             out["quat"][:k] = qt.normalize(qt.multiply(ekf.start_turn, out["quat"][:k]))

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+from estimator import core
 from estimator.config import NoiseConfig
 from estimator.ekf import GyroCalEKF
 from estimator.preintegration import aid_at_knots, knot_indices
@@ -168,3 +169,30 @@ def test_refine_reports_a_late_aid_and_takes_its_delay(tmp_path, capsys):
     assert "velocity aid lags" not in capsys.readouterr().err
     diag = json.loads(out.read_text())["gyro"]["diagnostics"]
     assert abs(diag["vel_aid_lag_s"]) < 0.02 and diag["vel_aid_delay_applied_s"] == float(m.group(3))
+
+
+def test_step_and_run_agree_with_the_aid(flight):
+    """The per-sample path with ``vel=`` and the batch path are one implementation (to rounding), and so is a
+    hand-driven predict / accumulate(vel=) / update loop."""
+    from sim.consistency import sample_steps, step_through
+
+    log = flight.slice(0, 3000)
+    a, b, c = (GyroCalEKF(START, NoiseConfig.vehicle(), rate=100.0) for _ in range(3))
+    ra = a.run(log)
+    rb = step_through(b, log)
+    np.testing.assert_allclose(rb["quat"], ra["quat"], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(rb["v"], ra["v"], rtol=0, atol=1e-10)
+    np.testing.assert_array_equal(rb["flags"], ra["flags"])
+    assert (ra["flags"] & core.F_VEL).any() and a.n_updates == b.n_updates
+    has_vel = np.all(np.isfinite(log.vel), axis=1)
+    for k, dt in enumerate(sample_steps(log.t)):
+        if not c.initialized:
+            c.step(log.gyro[k], log.acc[k], log.mag[k], dt=dt, vel=log.vel[k] if has_vel[k] else None)
+            continue
+        c.predict(log.gyro[k], dt=dt)
+        c.accumulate(log.acc[k], log.mag[k], vel=log.vel[k] if has_vel[k] else None)
+        if ra["update"][k]:
+            c.update()
+    np.testing.assert_allclose(c.q, a.q, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(c.P, a.P, rtol=0, atol=1e-12)
+    assert c.n_updates["vel"] == a.n_updates["vel"] > 100
