@@ -47,7 +47,7 @@ def main(argv=None):
     ap.add_argument("--skip-ahrs", action="store_true")
     a = ap.parse_args(argv)
 
-    from estimator import GyroCalEKF
+    from estimator import GyroCalEKF, core
     from sim.consistency import MAG_REF
     from sim.flight import simulate_flight
     from sim.motion import HandheldConfig
@@ -64,7 +64,7 @@ def main(argv=None):
 
     for rate in (5.0, 10.0, 20.0):
         us = _best(lambda: GyroCalEKF(None, rate=100.0, update_rate=rate, mag_ref=MAG_REF).run(log), a.repeat) / n * 1e6
-        rows.append((f"GyroCalEKF.run (33 states, updates {rate:g} Hz{', default' if rate == 10.0 else ''})", us,
+        rows.append((f"GyroCalEKF.run ({core.NX} states, updates {rate:g} Hz{', default' if rate == 10.0 else ''})", us,
                      TARGETS["run"] if rate == 10.0 else None))
 
     m = min(n, int(a.step_minutes * 6000))
