@@ -189,6 +189,11 @@ class EKFOptions:
         whose tilts stay small, an unknown declination is confounded with the gyro's misalignment about its z
         axis (a heading error and that misalignment both turn the tilt by the tilt times the angle), so D_xy -
         D_yx is learnt only when it is given (with the model's error, :data:`DECLINATION_GIVEN_STD_DEG`);
+    aid_heading_hold: deg; with a velocity aid, while the heading's 1-sigma exceeds this the accelerometer and
+        the aid correct attitude and velocity only, not D, b or the accelerometer's bias: a heading error turns
+        the accelerometer's horizontal velocity increments against the aid's, and a large one beyond what the
+        error state's linearisation holds (without a magnetometer the heading starts unknown; with one, an
+        unknown declination makes it uncertain by 20 deg), which would otherwise be read as tilt and D errors;
     max_open_time: s; a hand-driven ``predict`` loop that has not closed an interval (``update``) for this
         long raises an error rather than silently stopping the corrections.
     """
@@ -218,6 +223,7 @@ class EKFOptions:
     mag_heading_reject_time: float = 10.0
     mag_bad_share: float = 0.2
     declination: float | None = None
+    aid_heading_hold: float = 10.0
 
     def to_dict(self):
         d = asdict(self)

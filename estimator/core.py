@@ -64,7 +64,9 @@ Per update interval of length ``T`` (:func:`close_interval`):
 
   It makes the velocity, and through the accelerometer's velocity increments the tilt, observable at every
   time (not only as far as the Ornstein-Uhlenbeck prior bounds the velocity): on a vehicle, whose specific
-  force is mostly thrust along the body, that is what lets D's roll and pitch columns be learnt.
+  force is mostly thrust along the body, that is what lets D's roll and pitch columns be learnt.  It needs a
+  heading reference (the magnetometer's field): without one it is not used (``n_vel_unreferenced``); while the
+  heading's 1-sigma exceeds ``aid_heading_hold`` it and the accelerometer do not change D, b or ba.
 * rest (gyro and accelerometer steady for ``rest_min_t``): zero velocity ``y = -v`` and zero rate
   ``y = mean(u) - b`` (H = I on ``db``, R = gyro_noise^2/T + (rest_rate_std D_scale)^2).
 * magnetometer, mode heading (default): the heading of the world-frame mean field against the reference's::
@@ -130,7 +132,7 @@ _FIELDS = [
     # counters
     ("n_samples", 1), ("n_intervals", 1), ("n_acc", 1), ("n_acc_downweighted", 1), ("n_mag", 1),
     ("n_mag_rejected", 1), ("n_mag_forced", 1), ("n_rest", 1), ("n_mag_new_ref", 1), ("n_vel", 1),
-    ("n_vel_downweighted", 1),
+    ("n_vel_downweighted", 1), ("n_vel_unreferenced", 1),
     # outcome of the last closed interval
     ("last_acc_y", 3), ("last_acc_nis", 1), ("last_mag_y", 3), ("last_mag_nis", 1), ("last_vel_nis", 1), ("last_flags", 1),
     ("last_S", 9),
@@ -149,7 +151,7 @@ PARAMS = ["gyro_noise", "matrix_rw", "bias_rw", "acc_noise", "acc_bias", "vel_st
           "mag_max_rejection_time", "mag_rejection_factor", "mag_ref_tau", "rest_th_gyr", "rest_th_acc",
           "rest_min_t", "rest_tau", "rest_rate_std", "zupt_std", "init_time", "init_tilt_std",
           "init_heading_std", "max_open_time", "mag_learns_matrix", "mag_heading_th", "mag_heading_reject_time", "mag_bad_share", "motion_tau",
-          "acc_offset_rw", "gap_ang_acc", "nominal_dt", "vel_aid_std", "declination", "declination_std"]
+          "acc_offset_rw", "gap_ang_acc", "nominal_dt", "vel_aid_std", "declination", "declination_std", "aid_heading_hold"]
 PI = {name: i for i, name in enumerate(PARAMS)}
 
 # flags of an update interval (``last_flags`` and the batch result's ``flags``): bit values
@@ -791,6 +793,10 @@ def close_interval(s, p):
     T = s[O_T]
     _flush_prediction(s, p)
     P = s[O_P:O_P + NX * NX].reshape((NX, NX))
+    # with a velocity aid, a heading still far from known turns the accelerometer's horizontal increments against
+    # the aid's velocities by more than the error state's linearisation holds: until it is known, the
+    # accelerometer and the aid correct attitude and velocity only (D, b and the accelerometer's bias held)
+    hold_cal = s[O_dec_open] > 0.5 and P[2, 2] > p[P_aid_heading_hold] ** 2
     # Ornstein-Uhlenbeck velocity step
     phi = math.exp(-T / p[P_vel_tau])
     for i in range(3, 6):
@@ -820,6 +826,8 @@ def close_interval(s, p):
                 H[i, 25 + j] = s[O_acc_G + 9 * i + j]
         R = np.eye(3) * (p[P_acc_noise] ** 2 * s[O_acc_dt2] + (p[P_acc_bias] * Ta) ** 2)
         mask = np.ones(NX, dtype=np.bool_)
+        if hold_cal:
+            mask[9:24] = False
         nis, down = _kalman_update(s, H, y, R, mask, p[P_chi2_acc])
         # the motion's intensity, estimated from the innovations (covariance matching): the velocity prior's
         # driving noise is scaled by the recent mean NIS per dimension, never below the prior's own
@@ -858,6 +866,8 @@ def close_interval(s, p):
             y[i] = s[O_vel_aid + i] + s[O_vel_aid_dv + i] - s[O_v + i]
         R = np.eye(3) * p[P_vel_aid_std] ** 2
         mask = np.ones(NX, dtype=np.bool_)
+        if hold_cal:
+            mask[9:24] = False
         nis, down = _kalman_update(s, H, y, R, mask, p[P_chi2_acc])
         s[O_last_vel_nis] = nis
         s[O_vel_aid_pending] = 0.0
@@ -932,13 +942,17 @@ def aid_velocity(s, p, v0, v1, v2):
     carried to the interval's end by the accelerometer samples that follow.  Ignored in the start-up phase."""
     if s[O_phase] < 1.0:
         return
+    ref = s[O_mag_ref:O_mag_ref + 3]
+    if p[P_mag_mode] == 0.0 or not (ref[0] != 0.0 or ref[1] != 0.0 or ref[2] != 0.0):
+        # no heading reference: the aid's velocities would meet the accelerometer's increments turned by an
+        # unknown heading, far beyond the error state's linear range (a coarse alignment is not done): unused
+        s[O_n_vel_unreferenced] += 1.0
+        return
     if s[O_dec_open] < 0.5:
         # the aid's frame is true north; the world frame so far was the reference field's (magnetic north):
         # the attitude's heading and the reference's are both off by the declination, the same error
         s[O_dec_open] = 1.0
-        ref = s[O_mag_ref:O_mag_ref + 3]
-        has_ref = ref[0] != 0.0 or ref[1] != 0.0 or ref[2] != 0.0
-        sd2 = p[P_declination_std] ** 2 if p[P_mag_mode] != 0.0 and has_ref else 0.0
+        sd2 = p[P_declination_std] ** 2
         dec = p[P_declination] if sd2 > 0.0 else 0.0
         if dec != 0.0:
             # a declination given: the world frame turns from magnetic to true north at once (attitude, velocity

@@ -196,3 +196,19 @@ def test_step_and_run_agree_with_the_aid(flight):
     np.testing.assert_allclose(c.q, a.q, rtol=0, atol=1e-10)
     np.testing.assert_allclose(c.P, a.P, rtol=0, atol=1e-12)
     assert c.n_updates["vel"] == a.n_updates["vel"] > 100
+
+
+def test_aid_without_a_heading_reference_is_not_used(tmp_path, capsys):
+    """Without a magnetometer the heading is unknown (1 rad): the aid's velocities would meet the accelerometer's
+    increments turned by it, far beyond the error state's linear range (the filter's heading sigma collapsed to
+    1 deg while it was 8 deg off, and D_xx went 3 % off).  The aid is then not used, and the command says so."""
+    log = _flight(3, minutes=1.0)
+    path = tmp_path / "aided.csv"
+    write_log_csv(path, log)
+    out = tmp_path / "c.json"
+    assert cli.main(["refine", str(path), "--out", str(out), "--mag", "off"]) == 0
+    assert (f"gyrocal: warning: {path}: the velocity aid was not used: it needs the heading from a magnetometer "
+            f"(the log has none, or --mag off), and a coarse alignment from the aid alone is not done"
+            in capsys.readouterr().err)
+    diag = json.loads(out.read_text())["gyro"]["diagnostics"]
+    assert diag["vel_aid_updates"] == 0 and diag["vel_aid_unreferenced"] > 200

@@ -217,8 +217,13 @@ def run(args):
         "acc_bias": np.asarray(ekf.acc_bias, dtype=float).tolist(),
         "acc_bias_std": np.asarray(res["acc_bias_std"][-1], dtype=float).tolist(),
         "vel_aid_updates": counts["vel"],
+        "vel_aid_unreferenced": counts["vel_unreferenced"],
     })
-    if log.has_vel:
+    if counts["vel_unreferenced"] and not counts["vel"] and not args.quiet:
+        print(f"gyrocal: warning: {args.log}: the velocity aid was not used: it needs the heading from a "
+              f"magnetometer (the log has none, or --mag off), and a coarse alignment from the aid alone is not "
+              f"done", file=__import__("sys").stderr)
+    if log.has_vel and counts["vel"]:
         _check_aid_lag(args, log, res, ekf, cal, delay)
     if ekf.declination is not None:
         # with a velocity aid the world frame is true north and the field's heading is the declination
@@ -357,7 +362,7 @@ def _auto_profile(args, log, init):
 
     if args.profile != "auto":
         return args.profile, {"given": True}
-    if log.has_vel:
+    if log.has_vel and log.has_mag and args.mag != "off":
         if not args.quiet:
             print("profile: vehicle (the log has a velocity aid: it measures the velocity that the hand-held "
                   "profile's prior would bound)")
