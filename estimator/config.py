@@ -194,6 +194,9 @@ class EKFOptions:
         the accelerometer's horizontal velocity increments against the aid's, and a large one beyond what the
         error state's linearisation holds (without a magnetometer the heading starts unknown; with one, an
         unknown declination makes it uncertain by 20 deg), which would otherwise be read as tilt and D errors;
+    align_heading_std: deg; without a field the heading is aligned from the aid alone (its horizontal velocity
+        changes against the accelerometer's) once their sum makes it known to this, and the aid is used from then
+        on (3: about 3 m/s of horizontal velocity change in quadrature for a 0.1 m/s aid);
     max_open_time: s; a hand-driven ``predict`` loop that has not closed an interval (``update``) for this
         long raises an error rather than silently stopping the corrections.
     """
@@ -224,6 +227,7 @@ class EKFOptions:
     mag_bad_share: float = 0.2
     declination: float | None = None
     aid_heading_hold: float = 10.0
+    align_heading_std: float = 3.0
 
     def to_dict(self):
         d = asdict(self)

@@ -65,7 +65,8 @@ Per update interval of length ``T`` (:func:`close_interval`):
   It makes the velocity, and through the accelerometer's velocity increments the tilt, observable at every
   time (not only as far as the Ornstein-Uhlenbeck prior bounds the velocity): on a vehicle, whose specific
   force is mostly thrust along the body, that is what lets D's roll and pitch columns be learnt.  It needs a
-  heading reference (the magnetometer's field): without one it is not used (``n_vel_unreferenced``); while the
+  heading reference (the magnetometer's field): without one it is held back (``n_vel_unreferenced``) until its
+  own velocity changes have aligned the heading (:func:`_align_heading`); while the
   heading's 1-sigma exceeds ``aid_heading_hold`` it and the accelerometer do not change D, b or ba.
 * rest (gyro and accelerometer steady for ``rest_min_t``): zero velocity ``y = -v`` and zero rate
   ``y = mean(u) - b`` (H = I on ``db``, R = gyro_noise^2/T + (rest_rate_std D_scale)^2).
@@ -121,6 +122,9 @@ _FIELDS = [
     ("S", 36), ("S_dt", 36), ("Q_att", 9), ("T", 1), ("n", 1),
     ("dv", 3), ("acc_C", 9), ("acc_G", 27), ("acc_dt2", 1), ("acc_T", 1), ("acc_n", 1), ("acc_since", 1),
     ("vel_aid", 3), ("vel_aid_dv", 3), ("vel_aid_pending", 1), ("dec_open", 1),
+    # heading alignment from the aid alone (no field): accelerometer increment since the last fix, that fix, and
+    # the sums over fix pairs (a.g, a x g, |g|^2, horizontal); aligned: the heading is then referenced
+    ("align_acc", 3), ("align_prev", 3), ("align_on", 1), ("align_sums", 3), ("aligned", 1),
     ("mag_sum", 3), ("mag_n", 1), ("mag_bad", 1), ("mag_good", 3), ("gyro_sum", 3), ("rate_sum", 1), ("rest_all", 1),
     # rest detector (low-passed rate rad/s and specific force m/s^2, time steady s)
     ("motion_scale", 1), ("acc_y_mean", 3), ("rest_lp_w", 3), ("rest_lp_a", 3), ("rest_time", 1), ("rest_seeded", 1),
@@ -151,7 +155,7 @@ PARAMS = ["gyro_noise", "matrix_rw", "bias_rw", "acc_noise", "acc_bias", "vel_st
           "mag_max_rejection_time", "mag_rejection_factor", "mag_ref_tau", "rest_th_gyr", "rest_th_acc",
           "rest_min_t", "rest_tau", "rest_rate_std", "zupt_std", "init_time", "init_tilt_std",
           "init_heading_std", "max_open_time", "mag_learns_matrix", "mag_heading_th", "mag_heading_reject_time", "mag_bad_share", "motion_tau",
-          "acc_offset_rw", "gap_ang_acc", "nominal_dt", "vel_aid_std", "declination", "declination_std", "aid_heading_hold"]
+          "acc_offset_rw", "gap_ang_acc", "nominal_dt", "vel_aid_std", "declination", "declination_std", "aid_heading_hold", "align_heading_std"]
 PI = {name: i for i, name in enumerate(PARAMS)}
 
 # flags of an update interval (``last_flags`` and the batch result's ``flags``): bit values
@@ -402,6 +406,10 @@ def accumulate(s, p, acc, has_acc, mag, has_mag, dt):
             s[O_acc_dt2] += h * h
             s[O_acc_T] += h
             s[O_acc_n] += 1.0
+            if s[O_align_on] > 0.5:
+                s[O_align_acc] += fw0 * h
+                s[O_align_acc + 1] += fw1 * h
+                s[O_align_acc + 2] += (fw2 + p[P_gravity]) * h
             if s[O_vel_aid_pending] > 0.5:  # carry a velocity aid's sample to the interval's end
                 s[O_vel_aid_dv] += fw0 * h
                 s[O_vel_aid_dv + 1] += fw1 * h
@@ -936,6 +944,55 @@ def _open_interval(s):
 
 
 @njit(cache=_CACHE)
+def _turn_world(s, angle):
+    """Turn the world frame by ``angle`` rad about NED down: attitude, velocity and the reference fields (the
+    covariance's world-frame blocks are left as they are)."""
+    q = s[O_q:O_q + 4]
+    quat_mul_into(q, math.cos(0.5 * angle), 0.0, 0.0, math.sin(0.5 * angle), q[0], q[1], q[2], q[3])
+    c, sn = math.cos(angle), math.sin(angle)
+    for o in (O_mag_ref, O_mag_home, O_mag_cand, O_v, O_v_c, O_align_prev):
+        x0, x1 = s[o], s[o + 1]
+        s[o] = c * x0 - sn * x1
+        s[o + 1] = sn * x0 + c * x1
+
+
+@njit(cache=_CACHE)
+def _align_heading(s, p, v0, v1, v2):
+    """Heading from the aid alone, for a filter without a field: over consecutive fixes the aid's horizontal
+    velocity change ``g`` is the accelerometer's world-frame increment ``a`` turned by the heading error ``psi``
+    (``g = Rz(psi) a``); ``psi = atan2(sum a x g, sum a.g)``, known to about ``sqrt(2) vel_aid_std / |g|_sum``.
+    Once that is below ``align_heading_std`` the world frame is turned by ``psi``, the heading's variance set to
+    it, and the aid is used from the next fix on."""
+    if s[O_align_on] > 0.5:
+        a0, a1 = s[O_align_acc], s[O_align_acc + 1]
+        g0, g1 = v0 - s[O_align_prev], v1 - s[O_align_prev + 1]
+        s[O_align_sums] += a0 * g0 + a1 * g1
+        s[O_align_sums + 1] += a0 * g1 - a1 * g0
+        s[O_align_sums + 2] += g0 * g0 + g1 * g1
+    s[O_align_on] = 1.0
+    s[O_align_prev] = v0
+    s[O_align_prev + 1] = v1
+    s[O_align_prev + 2] = v2
+    for i in range(3):
+        s[O_align_acc + i] = 0.0
+    sgg = s[O_align_sums + 2]
+    if sgg <= 0.0:
+        return
+    var = 2.0 * p[P_vel_aid_std] ** 2 / sgg
+    if var > p[P_align_heading_std] ** 2:
+        return
+    psi = math.atan2(s[O_align_sums + 1], s[O_align_sums])
+    _turn_world(s, psi)
+    P = s[O_P:O_P + NX * NX].reshape((NX, NX))
+    for j in range(NX):
+        P[2, j] = 0.0
+        P[j, 2] = 0.0
+    P[2, 2] = var
+    s[O_aligned] = 1.0
+    s[O_align_on] = 0.0
+
+
+@njit(cache=_CACHE)
 def aid_velocity(s, p, v0, v1, v2):
     """A velocity aid's sample (NED, m/s) valid at the current sample's time: it replaces an earlier one of the
     open interval (one per interval: a GNSS velocity's errors are correlated over a fraction of a second) and is
@@ -943,27 +1000,23 @@ def aid_velocity(s, p, v0, v1, v2):
     if s[O_phase] < 1.0:
         return
     ref = s[O_mag_ref:O_mag_ref + 3]
-    if p[P_mag_mode] == 0.0 or not (ref[0] != 0.0 or ref[1] != 0.0 or ref[2] != 0.0):
+    if (p[P_mag_mode] == 0.0 or not (ref[0] != 0.0 or ref[1] != 0.0 or ref[2] != 0.0)) and s[O_aligned] < 0.5:
         # no heading reference: the aid's velocities would meet the accelerometer's increments turned by an
-        # unknown heading, far beyond the error state's linear range (a coarse alignment is not done): unused
+        # unknown heading, far beyond the error state's linear range; unused until the aid itself has aligned
+        # the heading (its velocity changes against the accelerometer's)
         s[O_n_vel_unreferenced] += 1.0
+        _align_heading(s, p, v0, v1, v2)
         return
+    if s[O_aligned] > 0.5:
+        s[O_dec_open] = 1.0  # the world frame is the aid's: no field to take a declination from
     if s[O_dec_open] < 0.5:
         # the aid's frame is true north; the world frame so far was the reference field's (magnetic north):
         # the attitude's heading and the reference's are both off by the declination, the same error
         s[O_dec_open] = 1.0
         sd2 = p[P_declination_std] ** 2
         dec = p[P_declination] if sd2 > 0.0 else 0.0
-        if dec != 0.0:
-            # a declination given: the world frame turns from magnetic to true north at once (attitude, velocity
-            # and the reference fields; the covariance's world-frame blocks are left as they are)
-            q = s[O_q:O_q + 4]
-            quat_mul_into(q, math.cos(0.5 * dec), 0.0, 0.0, math.sin(0.5 * dec), q[0], q[1], q[2], q[3])
-            c, sn = math.cos(dec), math.sin(dec)
-            for o in (O_mag_ref, O_mag_home, O_mag_cand, O_v, O_v_c):
-                x0, x1 = s[o], s[o + 1]
-                s[o] = c * x0 - sn * x1
-                s[o + 1] = sn * x0 + c * x1
+        if dec != 0.0:  # a declination given: the world frame turns from magnetic to true north at once
+            _turn_world(s, dec)
         if sd2 > 0.0:
             P = s[O_P:O_P + NX * NX].reshape((NX, NX))
             P[2, 2] += sd2

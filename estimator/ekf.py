@@ -166,6 +166,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
             mag_bad_share=o.mag_bad_share, motion_tau=n.motion_tau, acc_offset_rw=n.acc_offset_rw,
             gap_ang_acc=n.gap_ang_acc, nominal_dt=1.0 / self.rate, vel_aid_std=n.vel_aid_std,
             declination=math.radians(o.declination or 0.0), aid_heading_hold=math.radians(o.aid_heading_hold),
+            align_heading_std=math.radians(o.align_heading_std),
             declination_std=n.declination_std if o.declination is None else math.radians(DECLINATION_GIVEN_STD_DEG))
         for k, v in vals.items():
             self._p[core.PI[k]] = v

@@ -198,17 +198,31 @@ def test_step_and_run_agree_with_the_aid(flight):
     assert c.n_updates["vel"] == a.n_updates["vel"] > 100
 
 
-def test_aid_without_a_heading_reference_is_not_used(tmp_path, capsys):
+def test_aid_without_a_field_aligns_the_heading_from_manoeuvres(tmp_path, capsys):
     """Without a magnetometer the heading is unknown (1 rad): the aid's velocities would meet the accelerometer's
-    increments turned by it, far beyond the error state's linear range (the filter's heading sigma collapsed to
-    1 deg while it was 8 deg off, and D_xx went 3 % off).  The aid is then not used, and the command says so."""
-    log = _flight(3, minutes=1.0)
-    path = tmp_path / "aided.csv"
-    write_log_csv(path, log)
+    increments turned by it, far beyond the error state's linear range (the heading's sigma collapsed to 1 deg
+    while it was 8 deg off, and D_xx went 3 % off).  The aid is held back until its horizontal velocity changes,
+    against the accelerometer's, have aligned the heading (to 3 deg); a log without such manoeuvres (a hover) does
+    not use it, and the command says so."""
+    log = _flight(3, minutes=2.0)
+    truth = log.meta["true_calibration"].matrix
+    ekf, res = _run(log, mag_mode="off")
+    used = np.flatnonzero(res["vel_used"])
+    assert ekf.n_updates["vel_unreferenced"] > 20 and len(used) > 300
+    err = np.degrees(2 * np.arccos(np.clip(np.abs(np.sum(res["quat"] * log.truth["quat"], axis=1)), 0, 1)))
+    assert err[used[0]:].max() < 5.0, err[used[0]:].max()  # from the first fix used on (the start is unknown)
+    ref, _ = _run(log)  # with the field
+    assert np.linalg.norm(ekf.D - truth) < 1.2 * np.linalg.norm(ref.D - truth)
+
+    rng = np.random.default_rng([4, 1])
+    hover = simulate_flight(DroneConfig(duration=60.0, hover_prob=1.0), truth=offset_calibration(rng), rng=rng,
+                            gnss_rate=5.0)
+    path = tmp_path / "hover.csv"
+    write_log_csv(path, hover)
     out = tmp_path / "c.json"
     assert cli.main(["refine", str(path), "--out", str(out), "--mag", "off"]) == 0
-    assert (f"gyrocal: warning: {path}: the velocity aid was not used: it needs the heading from a magnetometer "
-            f"(the log has none, or --mag off), and a coarse alignment from the aid alone is not done"
-            in capsys.readouterr().err)
+    assert (f"gyrocal: warning: {path}: the velocity aid was not used: without a magnetometer (the log has none, "
+            f"or --mag off) its heading must come from horizontal manoeuvres (the aid's velocity changes against "
+            f"the accelerometer's), and this log has too few" in capsys.readouterr().err)
     diag = json.loads(out.read_text())["gyro"]["diagnostics"]
     assert diag["vel_aid_updates"] == 0 and diag["vel_aid_unreferenced"] > 200

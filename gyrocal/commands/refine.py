@@ -220,9 +220,9 @@ def run(args):
         "vel_aid_unreferenced": counts["vel_unreferenced"],
     })
     if counts["vel_unreferenced"] and not counts["vel"] and not args.quiet:
-        print(f"gyrocal: warning: {args.log}: the velocity aid was not used: it needs the heading from a "
-              f"magnetometer (the log has none, or --mag off), and a coarse alignment from the aid alone is not "
-              f"done", file=__import__("sys").stderr)
+        print(f"gyrocal: warning: {args.log}: the velocity aid was not used: without a magnetometer (the log has "
+              f"none, or --mag off) its heading must come from horizontal manoeuvres (the aid's velocity changes "
+              f"against the accelerometer's), and this log has too few", file=__import__("sys").stderr)
     if log.has_vel and counts["vel"]:
         _check_aid_lag(args, log, res, ekf, cal, delay)
     if ekf.declination is not None:
