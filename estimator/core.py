@@ -125,6 +125,8 @@ _FIELDS = [
     # heading alignment from the aid alone (no field): accelerometer increment since the last fix, that fix, and
     # the sums over fix pairs (a.g, a x g, |g|^2, horizontal); aligned: the heading is then referenced
     ("align_acc", 3), ("align_prev", 3), ("align_on", 1), ("align_sums", 3), ("aligned", 1),
+    # a turn of the world frame (rad about down) not yet applied to the attitudes a batch run has recorded
+    ("turn_pending", 1),
     ("mag_sum", 3), ("mag_n", 1), ("mag_bad", 1), ("mag_good", 3), ("gyro_sum", 3), ("rate_sum", 1), ("rest_all", 1),
     # rest detector (low-passed rate rad/s and specific force m/s^2, time steady s)
     ("motion_scale", 1), ("acc_y_mean", 3), ("rest_lp_w", 3), ("rest_lp_a", 3), ("rest_time", 1), ("rest_seeded", 1),
@@ -946,7 +948,9 @@ def _open_interval(s):
 @njit(cache=_CACHE)
 def _turn_world(s, angle):
     """Turn the world frame by ``angle`` rad about NED down: attitude, velocity and the reference fields (the
-    covariance's world-frame blocks are left as they are)."""
+    covariance's world-frame blocks are left as they are; :func:`run_batch` turns the attitudes and velocities it
+    has recorded by the same angle, so a run's output is in one frame)."""
+    s[O_turn_pending] += angle
     q = s[O_q:O_q + 4]
     quat_mul_into(q, math.cos(0.5 * angle), 0.0, 0.0, math.sin(0.5 * angle), q[0], q[1], q[2], q[3])
     c, sn = math.cos(angle), math.sin(angle)
@@ -1121,6 +1125,22 @@ def finish_startup(s, p, turn, has_mag):
 
 # ---------------------------------------------------------------------------------------------- batch
 @njit(cache=_CACHE)
+def _turn_rows(out_q, out_v, k, angle):
+    """Rows ``0..k-1`` of recorded attitudes (body->world) and world-frame velocities turned by ``angle`` rad about
+    down (the world frame turned since they were recorded)."""
+    cw, sw = math.cos(0.5 * angle), math.sin(0.5 * angle)
+    c, sn = math.cos(angle), math.sin(angle)
+    q = np.empty(4)
+    for i in range(k):
+        quat_mul_into(q, cw, 0.0, 0.0, sw, out_q[i, 0], out_q[i, 1], out_q[i, 2], out_q[i, 3])
+        for j in range(4):
+            out_q[i, j] = q[j]
+        x0, x1 = out_v[i, 0], out_v[i, 1]
+        out_v[i, 0] = c * x0 - sn * x1
+        out_v[i, 1] = sn * x0 + c * x1
+
+
+@njit(cache=_CACHE)
 def run_batch(s, p, t, gyro, acc, has_acc, mag, has_mag, vel, has_vel, start,
               out_q, out_v, out_D, out_b, out_std, out_flags, out_acc_nis, out_mag_nis, out_acc_y, out_mag_y,
               out_vel_nis):
@@ -1144,6 +1164,9 @@ def run_batch(s, p, t, gyro, acc, has_acc, mag, has_mag, vel, has_vel, start,
         else:
             dt = t[1] - t[0] if n > 1 else 0.01
         st = sample(s, p, gyro[k], acc[k], has_acc[k], mag[k], has_mag[k], dt, vel[k], has_vel[k])
+        if s[O_turn_pending] != 0.0:
+            _turn_rows(out_q, out_v, k, s[O_turn_pending])
+            s[O_turn_pending] = 0.0
         s[O_t_last] = t[k]
         s[O_t_last_set] = 1.0
         flags = 0

@@ -547,6 +547,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         st = core.sample_scalars(self._s, self._p, float(g0), float(g1), float(g2), float(a0), float(a1),
                                  float(a2), float(m0), float(m1), float(m2), has, float(dt), float(v0), float(v1),
                                  float(v2))
+        self._s[core.O_turn_pending] = 0.0  # no recorded rows to turn (run's only)
         if st < 0:  # the kernel changed nothing
             if st == -1:
                 raise ValueError("gyro is not finite (NaN or inf)")
@@ -598,7 +599,9 @@ class GyroCalEKF(ExtendedKalmanFilter):
         """Filter a whole log (an :class:`initcal.ImuLog`: ``t`` s, ``gyro`` raw, ``acc`` m/s^2, ``mag``
         optional; rows of ``acc`` or ``mag`` with NaN mean "no reading of that sensor at this sample", so
         sensors at their own rates are logged on the gyro's time line; ``vel``, a velocity aid, NED m/s, NaN rows
-        without a fix, optional).  Continues from the current state (a
+        without a fix, optional).  Rows recorded before the world frame turns (a given declination when the aid
+        arrives, the heading aligned from the aid) are turned with it, so the result is in one frame.  Continues
+        from the current state (a
         fresh filter starts with the start-up window).  Returns :class:`EKFResult`."""
         t = np.ascontiguousarray(log.t, dtype=float)
         N = len(t)

@@ -213,6 +213,16 @@ def test_aid_without_a_field_aligns_the_heading_from_manoeuvres(tmp_path, capsys
     assert err[used[0]:].max() < 5.0, err[used[0]:].max()  # from the first fix used on (the start is unknown)
     ref, _ = _run(log)  # with the field
     assert np.linalg.norm(ekf.D - truth) < 1.2 * np.linalg.norm(ref.D - truth)
+    # the rows before the alignment are turned with the world frame: the whole result is in one frame (the
+    # smoother starts from it; it did not converge from the unturned start)
+    assert err[:used[0]].max() < 6.0, err[:used[0]].max()
+    path, init, out = tmp_path / "aligned.csv", tmp_path / "START.json", tmp_path / "s.json"
+    write_log_csv(path, log)
+    init.write_text(START.to_json())
+    assert cli.main(["refine", str(path), "--init", str(init), "--mag", "off", "--smoother", "--out", str(out)]) == 0
+    d_smoother = np.array(json.loads(out.read_text())["gyro"]["matrix"])
+    assert np.linalg.norm(d_smoother - truth) < 0.75 * np.linalg.norm(np.eye(3) - truth)
+    capsys.readouterr()
 
     rng = np.random.default_rng([4, 1])
     hover = simulate_flight(DroneConfig(duration=60.0, hover_prob=1.0), truth=offset_calibration(rng), rng=rng,
