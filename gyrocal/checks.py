@@ -410,6 +410,64 @@ def velocity_aid_lag(t, quat, acc, vel, gravity=9.80665, max_lag=0.5, step=0.005
     return lag, sigma, float(per_component), misfit(0.0) / np.sqrt(3.0), int(len(dv))
 
 
+def _fix_pairs(t, quat, acc, vel, gravity, spacing=1.0):
+    """(dv_aid (M, 3), dv_acc (M, 3)): between fixes of ``vel`` about ``spacing`` s apart (consecutive ones of
+    those), the aid's velocity change and the accelerometer's world-frame increment ``int (R(q) f + g_ned) dt``
+    (m/s; inputs as :func:`velocity_aid_lag`)."""
+    fix = np.flatnonzero(np.all(np.isfinite(vel), axis=1))
+    slot = np.floor((t[fix] - t[fix[0]]) / spacing)
+    fix = fix[np.r_[True, np.diff(slot) > 0]]
+    aw = qt.rotate(np.asarray(quat, dtype=float), np.nan_to_num(np.asarray(acc, dtype=float)))
+    aw[:, 2] += gravity
+    cum = np.concatenate([[np.zeros(3)], np.cumsum(aw[1:] * np.diff(t)[:, None], axis=0)])
+    return np.diff(vel[fix], axis=0), cum[fix[1:]] - cum[fix[:-1]]
+
+
+def velocity_aid_frame(t, quat, acc, vel, gravity=9.80665, noise=0.1, horizontal=True, declination=None):
+    """Whether a velocity aid (``vel`` (N, 3), m/s, NaN rows without a fix) is in the filter's NED frame, from its
+    velocity changes between fixes 1 s apart against the accelerometer's world-frame increments (``quat`` body->NED, the
+    filter's; ``acc`` m/s^2 bias-corrected): the problems found, as one sentence, or None.
+
+    Down: the correlation of the two vertical changes; below -0.5 the aid's down is up (an ENU or up-positive
+    velocity).  Horizontal: the best rotation about down between them (its angle) and the best mirror image
+    (east and north swapped, as ENU read as NED); the mirror fitting better, or a rotation further than 30 deg
+    from ``declination`` (deg, the field's heading in the aid's frame when it is known; else 45 deg from 0:
+    the World Magnetic Model's declination is within +-30 deg away from the magnetic poles) means the aid's axes
+    are not north, east, down (``horizontal`` False: not tested, for an attitude whose heading is not
+    referenced).  Each test needs the aid's changes to spread by more than 2 (down) or 3
+    (horizontal) ``noise`` (m/s), else it says nothing."""
+    t = np.asarray(t, dtype=float)
+    vel = np.asarray(vel, dtype=float)
+    if np.all(np.isfinite(vel), axis=1).sum() < 21:
+        return None
+    g, a = _fix_pairs(t, quat, acc, vel, gravity)
+    if len(g) < 10:
+        return None
+    problems = []
+    if np.std(g[:, 2]) > 2 * noise:
+        r = float(np.corrcoef(g[:, 2], a[:, 2])[0, 1])
+        if r < -0.5:
+            problems.append(f"its vertical velocity changes are opposite to the accelerometer's (correlation "
+                            f"{r:.2f}): vd must be positive down (NED); an ENU or up-positive velocity needs "
+                            f"converting")
+    if horizontal and np.sqrt(np.mean(np.sum(g[:, :2] ** 2, axis=1))) > 3 * noise:
+        dot = np.sum(a[:, 0] * g[:, 0] + a[:, 1] * g[:, 1])
+        crs = np.sum(a[:, 0] * g[:, 1] - a[:, 1] * g[:, 0])
+        # mirror: g = M a with M a reflection; the best one's fit is |sum over the reflected products|
+        m_dot = np.sum(a[:, 0] * g[:, 0] - a[:, 1] * g[:, 1])
+        m_crs = np.sum(a[:, 0] * g[:, 1] + a[:, 1] * g[:, 0])
+        rot, mir = np.hypot(dot, crs), np.hypot(m_dot, m_crs)
+        if mir > 1.5 * rot:
+            problems.append("its horizontal velocity changes are a mirror image of the accelerometer's: vn and ve "
+                            "must be north and east (NED); an ENU velocity has them swapped")
+        psi = float(np.degrees(np.arctan2(crs, dot)))
+        off = abs((psi - (declination or 0.0) + 180.0) % 360.0 - 180.0)
+        if mir <= 1.5 * rot and off > (45.0 if declination is None else 30.0):
+            problems.append(f"its horizontal velocity changes are turned {psi:.0f} deg from the accelerometer's: "
+                            f"vn, ve must be north and east (NED), not a body or other frame")
+    return "; ".join(problems) or None
+
+
 def check_calibration_log(log: ImuLog, gyro_unit="rad/s"):
     """All checks of this module, in order (saturation first: a clipped log can also look mis-scaled)."""
     check_saturation(log)

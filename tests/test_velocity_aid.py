@@ -236,3 +236,26 @@ def test_aid_without_a_field_aligns_the_heading_from_manoeuvres(tmp_path, capsys
             f"the accelerometer's), and this log has too few" in capsys.readouterr().err)
     diag = json.loads(out.read_text())["gyro"]["diagnostics"]
     assert diag["vel_aid_updates"] == 0 and diag["vel_aid_unreferenced"] > 200
+
+
+@pytest.mark.parametrize("convert, problem", [
+    (lambda v: v * np.array([1.0, 1.0, -1.0]),
+     re.escape("its vertical velocity changes are opposite to the accelerometer's (correlation -0.9")),
+    (lambda v: v[:, [1, 0, 2]] * np.array([1.0, 1.0, -1.0]),
+     re.escape("its horizontal velocity changes are a mirror image of the accelerometer's: vn and ve must be north "
+               "and east (NED); an ENU velocity has them swapped")),
+    (lambda v: np.column_stack([-v[:, 1], v[:, 0], v[:, 2]]),
+     r"its horizontal velocity changes are turned 9\d deg from the accelerometer's: vn, ve must be north and east "
+     r"\(NED\), not a body or other frame"),
+])
+def test_refine_refuses_an_aid_not_in_ned(tmp_path, capsys, convert, problem):
+    """An aid in ENU (east, north, up), up-positive or in another frame: exit 2, the problem named, nothing
+    written (judged through the filter's attitude without the aid)."""
+    log = _flight(2, minutes=2.0)
+    log.vel = convert(log.vel)
+    path, out = tmp_path / "aided.csv", tmp_path / "c.json"
+    write_log_csv(path, log)
+    assert cli.main(["refine", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: the velocity aid (vn, ve, vd) is not in NED: " in err and re.search(problem, err), err
+    assert not out.exists()

@@ -190,10 +190,12 @@ def run(args):
         init = GyroCalibration(D0, b0, cov, unit=unit, method="nominal")
     start = init
     mag = log.mag if args.mag != "off" else None
-    ekf = GyroCalEKF(start, noise, rate=log.rate, update_rate=args.update_rate,
-                     mag_mode=args.mag if mag is not None else "off",
-                     mag_ref=tuple(_parse_ref(args.mag_ref)) if args.mag_ref else None,
-                     declination=getattr(args, "declination", None))
+    ekf_options = dict(update_rate=args.update_rate, mag_mode=args.mag if mag is not None else "off",
+                       mag_ref=tuple(_parse_ref(args.mag_ref)) if args.mag_ref else None,
+                       declination=getattr(args, "declination", None))
+    if log.has_vel:
+        _check_aid_frame(args, log, start, noise, ekf_options)
+    ekf = GyroCalEKF(start, noise, rate=log.rate, **ekf_options)
     res = ekf.run(log)
     if not res["acc_used"].any():
         raise UnobservableError(f"{args.log}: no accelerometer update: the log is shorter than one update "
@@ -316,6 +318,28 @@ def _delay_aid(log, delay):
     vel = np.full_like(log.vel, np.nan)
     vel[rows[keep]] = log.vel[fix[keep]]
     return dataclasses.replace(log, vel=vel)
+
+
+def _check_aid_frame(args, log, start, noise, ekf_options):
+    """InputError (exit 2, nothing written) when the velocity aid is not in NED (:func:`gyrocal.checks.
+    velocity_aid_frame`), judged through an attitude the aid did not shape: the filter run without it (about a
+    tenth of a second per 10 minutes of log)."""
+    import dataclasses
+
+    import numpy as np
+
+    from estimator import GyroCalEKF
+    from initcal.errors import InputError
+
+    from ..checks import velocity_aid_frame
+
+    plain = GyroCalEKF(start, noise, rate=log.rate, **ekf_options)
+    res = plain.run(dataclasses.replace(log, vel=None))
+    problem = velocity_aid_frame(log.t, res["quat"], log.acc - np.asarray(plain.acc_bias), log.vel, noise.gravity,
+                                 noise.vel_aid_std, horizontal=ekf_options["mag_mode"] != "off",
+                                 declination=ekf_options["declination"])
+    if problem:
+        raise InputError(f"{args.log}: the velocity aid (vn, ve, vd) is not in NED: {problem}")
 
 
 #: s; a velocity aid whose estimated lag exceeds this (and 3 sigma) is reported
