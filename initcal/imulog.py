@@ -23,6 +23,15 @@ from .errors import InputError
 #: m/s; a velocity aid faster than this is not a velocity in m/s (a unit error), not a vehicle of ours
 MAX_AID_SPEED = 350.0
 
+
+def nearest_rows(t, times):
+    """Index of the sample of ``t`` (s, increasing) nearest each of ``times`` (s; ties to the earlier): where a
+    reading taken at its own time goes on the gyro's time line."""
+    t = np.asarray(t, dtype=float)
+    times = np.asarray(times, dtype=float)
+    rows = np.clip(np.searchsorted(t, times), 1, len(t) - 1)
+    return np.where(np.abs(t[rows - 1] - times) <= np.abs(t[rows] - times), rows - 1, rows)
+
 @dataclass
 class ImuLog:
     t: np.ndarray

@@ -310,10 +310,10 @@ def _delay_aid(log, delay):
 
     import numpy as np
 
+    from initcal.imulog import nearest_rows
+
     fix = np.flatnonzero(np.all(np.isfinite(log.vel), axis=1))
-    rows = np.clip(np.searchsorted(log.t, log.t[fix] - delay), 1, len(log.t) - 1)
-    rows = np.where(np.abs(log.t[rows - 1] - (log.t[fix] - delay)) <= np.abs(log.t[rows] - (log.t[fix] - delay)),
-                    rows - 1, rows)
+    rows = nearest_rows(log.t, log.t[fix] - delay)
     keep = (log.t[fix] - delay >= log.t[0]) & (log.t[fix] - delay <= log.t[-1])
     vel = np.full_like(log.vel, np.nan)
     vel[rows[keep]] = log.vel[fix[keep]]

@@ -31,7 +31,7 @@ import os
 import numpy as np
 
 from initcal.errors import InputError
-from initcal.imulog import ImuLog
+from initcal.imulog import ImuLog, nearest_rows
 
 
 def _vec(data, prefix):
@@ -87,8 +87,7 @@ def _gnss_velocity(ulog, t):
             ok &= np.asarray(d.data["fix_type"]) >= 3
         if not ok.any():
             return None, f"{topic} (no valid 3-D fix)", delay
-        rows = np.clip(np.searchsorted(t, tf[ok]), 1, len(t) - 1)
-        rows = np.where(np.abs(t[rows - 1] - tf[ok]) <= np.abs(t[rows] - tf[ok]), rows - 1, rows)
+        rows = nearest_rows(t, tf[ok])
         vel = np.full((len(t), 3), np.nan)
         vel[rows] = v[ok]  # in time order: a later fix on the same row wins
         return vel, topic, delay
