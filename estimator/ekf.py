@@ -343,7 +343,10 @@ class GyroCalEKF(ExtendedKalmanFilter):
         cnt = {k: int(self._s[core.LAYOUT[k][0]]) for k in _COUNTERS}
         return GyroCalibration(self.D, self.b, self.P[core.MAT.start:core.BIA.stop, core.MAT.start:core.BIA.stop].copy(), unit=self.unit, method="ekf",
                                diagnostics={**cnt, "update_rate": self.options.update_rate,
-                                            "mag_ref_ned": None if self.mag_ref is None else self.mag_ref.tolist()})
+                                            "mag_ref_ned": None if self.mag_ref is None else self.mag_ref.tolist(),
+                                            **({} if self.declination is None else
+                                               {"declination_deg": self.declination[0],
+                                                "declination_std_deg": self.declination[1]})})
 
     @calibration.setter
     def calibration(self, cal):

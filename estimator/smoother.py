@@ -168,13 +168,15 @@ class SmootherResult:
 @dataclass
 class SolveOptions:
     """How every window is solved: the noise model, the EKF's options (rest detector, magnetometer dip gate),
-    the magnetometer's use (``mag_mode``, the reference ``field_ned`` or None), IPOPT's ``max_iter`` and
-    ``tol``, relinearisations ``max_outer``, the bias segment length s."""
+    the magnetometer's use (``mag_mode``, the reference ``field_ned`` or None, the 1-sigma ``heading_std`` rad of
+    that reference's heading: a consider parameter, the EKF's declination with a velocity aid), IPOPT's
+    ``max_iter`` and ``tol``, relinearisations ``max_outer``, the bias segment length s."""
 
     noise: NoiseConfig
     ekf: EKFOptions
     mag_mode: str = "heading"
     field_ned: np.ndarray | None = None
+    heading_std: float = 0.0
     max_iter: int = 200
     tol: float = 1e-8
     max_outer: int = 20
@@ -613,7 +615,7 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
     if not estimate_ba:
         consider = np.r_[consider, np.full(3, cfg.acc_offset_std)]
     cov, info, cstats = _covariance(problem, x, p, lz, W, gauge_w, fixed, (rg, ra, ro, rr, rm), rest, grid, mag,
-                                    consider, estimate_ba)
+                                    consider, estimate_ba, opts.heading_std if mag.mode == "heading" else 0.0)
     if not estimate_ba:
         # the bias held where the prior has it: its information goes on unchanged
         cov = np.pad(cov, ((0, 3), (0, 3)))
@@ -632,7 +634,7 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
 
 
 def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, residuals, rest, grid: _Grid,
-                mag: _Mag, consider_std=None, estimate_ba=True):
+                mag: _Mag, consider_std=None, estimate_ba=True, heading_std=0.0):
     """Marginal covariance of (D, b at the end, the accelerometer's bias) and information of (last attitude, last
     velocity, D, b, ba) for the next window, from the Gauss-Newton Hessian at the optimum (module docstring).
 
@@ -642,7 +644,8 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
     covariance of the estimate is the sandwich ``H^-1 (sum_g s_g H_g + H_prior) H^-1``.  ``consider_std`` (9,):
     1-sigma of the accelerometer's scale/misalignment error vec(E), which the smoother does not estimate; its
     effect on the estimate is added, and of the bias too (12,) when it is not estimated (``estimate_ba`` False:
-    the bias is among the ``fixed`` variables).  Returns (cov of (D, b[, ba]) 15x15 or 12x12, info of (last
+    the bias is among the ``fixed`` variables).  ``heading_std`` (rad): 1-sigma of the reference field's heading
+    (the heading residuals move by minus their weight per rad of it), considered the same way.  Returns (cov of (D, b[, ba]) 15x15 or 12x12, info of (last
     attitude, last velocity, D, b[, ba]) 21x21 or 18x18, stats)."""
     n = problem.x.size
     S = grid.S
@@ -733,6 +736,12 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
         nc = lz.acc_err.shape[2]
         Uc = solve(np.asarray(Jg["acc"].T @ lz.acc_err.reshape(-1, nc))[order])[len(nuis):][sel[6:]]
         reported += (Uc * np.asarray(consider_std, dtype=float) ** 2) @ Uc.T
+    if heading_std > 0 and "mag" in Jg:
+        # the reference's heading (the EKF's declination, with a velocity aid) is taken as given but uncertain:
+        # each heading residual w (y - psi_ref + ...) moves by -w per rad of it
+        dr = -_mag_col(lz, mag, "w")
+        uh = solve(np.asarray(Jg["mag"].T @ dr)[order][:, None])[len(nuis):][sel[6:], 0]
+        reported += heading_std**2 * np.outer(uh, uh)
     total = sum(c for c, _ in chi.values())
     dof_all = sum(m for _, m in chi.values()) + np.linalg.matrix_rank(Hp_local) - len(order)
     stats = {"chi2": groups, "chi2_dof": total / max(dof_all, 1),
@@ -775,12 +784,13 @@ def ekf_initial(log, prior, cfg, mag_field_ned=None, mag_mode="heading", options
 
 
 def smooth_after_ekf(log, start, noise, ekf_quat, ekf_calibration, mag_field_ned=None, use_mag=True,
-                     knot_interval=0.1, mag_mode=None, options=None):
+                     knot_interval=0.1, mag_mode=None, options=None, mag_heading_std=0.0):
     """The ``gyrocal refine --smoother`` step: :func:`smooth` from the EKF's attitude ``ekf_quat`` (N, 4) and
     linearised first about its final calibration, with the EKF's starting calibration ``start`` as the prior.
     ``options``: the EKF's :class:`EKFOptions` (its rest detector, magnetometer gates and ``mag_mode``);
     ``mag_mode`` overrides it (``"heading"``, ``"field"``, ``"off"``; default heading); ``mag_field_ned`` the
-    reference field (heading mode: its heading is north, its norm and dip gate the samples).
+    reference field (heading mode: its heading is north, its norm and dip gate the samples), ``mag_heading_std``
+    (rad) the 1-sigma of its heading (the EKF's declination with a velocity aid).
 
     A non-converged solve becomes :class:`~initcal.errors.UnobservableError` (exit status 3, nothing written).
     """
@@ -788,7 +798,8 @@ def smooth_after_ekf(log, start, noise, ekf_quat, ekf_calibration, mag_field_ned
         log = dataclasses.replace(log, mag=None)
     try:
         res = smooth(log, start, noise, attitude_init=ekf_quat, linearize_about=ekf_calibration,
-                     mag_field_ned=mag_field_ned, knot_interval=knot_interval, mag_mode=mag_mode, options=options)
+                     mag_field_ned=mag_field_ned, knot_interval=knot_interval, mag_mode=mag_mode, options=options,
+                     mag_heading_std=mag_heading_std)
     except SmootherNotConverged as exc:
         raise UnobservableError(f"the batch smoother did not converge: {exc}", parameters=[],
                                 reasons=[str(exc)]) from None
@@ -800,7 +811,7 @@ def smooth_after_ekf(log, start, noise, ekf_quat, ekf_calibration, mag_field_ned
 def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig | None = None, *,
            attitude_init="ekf", linearize_about=None, mag_field_ned=None, mag_mode=None, options=None,
            knot_interval=0.1, max_window=600.0, max_iter=200, tol=1e-8, max_outer=20, init_tau=1.0,
-           bias_segment=10.0):
+           bias_segment=10.0, mag_heading_std=0.0):
     """Batch MAP estimate of the attitude trajectory, the gyro matrix D and the bias b (constant, or slowly
     varying when ``config.bias_rw`` > 0) over ``log``.
 
@@ -827,6 +838,9 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
         magnetic north); field mode: the field (default: estimated, north = its horizontal direction).
     mag_mode : "heading", "field" or "off", optional
         How the magnetometer is used; default ``options.mag_mode`` ("heading").
+    mag_heading_std : float
+        rad, 1-sigma of ``mag_field_ned``'s heading (heading mode), carried into the covariance: with a velocity
+        aid the field's heading is the declination, the EKF's estimate (0: known).
     options : EKFOptions, optional
         The EKF's options: its start-up run (``attitude_init="ekf"``), and the rest detector (``rest_*``) and
         magnetometer dip gate (``mag_dip_th``) the smoother shares with it.
@@ -860,7 +874,7 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
     if mag_mode not in MAG_MODES:
         raise ValueError(f"mag_mode must be one of {', '.join(MAG_MODES)}, not {mag_mode!r}")
     opts = SolveOptions(cfg, ekf_opts, mag_mode, None if mag_field_ned is None else np.asarray(mag_field_ned, float),
-                        max_iter=max_iter, tol=tol, max_outer=max_outer, bias_segment=bias_segment)
+                        heading_std=float(mag_heading_std), max_iter=max_iter, tol=tol, max_outer=max_outer, bias_segment=bias_segment)
     t_start = time.perf_counter()
     n = len(log)
     n_win = max(1, int(np.ceil(log.duration / max_window - 1e-9)))
@@ -887,7 +901,8 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
             if w == 0 and opts.field_ned is None and sub_log.has_vel and mag_mode != "off":
                 # a velocity aid makes the EKF's world frame true north: the field's heading is its declination
                 ref = cal_ekf.diagnostics.get("mag_ref_ned")
-                opts = dataclasses.replace(opts, field_ned=None if ref is None else np.asarray(ref, float))
+                opts = dataclasses.replace(opts, field_ned=None if ref is None else np.asarray(ref, float),
+                                           heading_std=np.radians(cal_ekf.diagnostics.get("declination_std_deg", 0.0)))
             q_init, theta_lin = _after_startup(sub_log, q_ekf, cal_ekf.vector)[knots], cal_ekf.vector
         elif attitude_init is not None and not isinstance(attitude_init, str):
             if w == 0 and linearize_about is not None:

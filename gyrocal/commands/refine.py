@@ -236,7 +236,8 @@ def run(args):
         from estimator.smoother import smooth_after_ekf
 
         sm = smooth_after_ekf(log, start, noise, res["quat"], cal, mag_field_ned=ekf.mag_ref,
-                              use_mag=mag is not None, knot_interval=args.knot_interval, options=ekf.options)
+                              use_mag=mag is not None, knot_interval=args.knot_interval, options=ekf.options,
+                              mag_heading_std=np.radians(ekf.declination[1]) if ekf.declination else 0.0)
         ekf_cal, cal, res = cal, sm.calibration, {**res, "quat": sm.quat}
         cal.diagnostics = {**ekf_cal.diagnostics, **cal.diagnostics,
                            "std_ratio_to_start": (cal.std / start_std).tolist(),
