@@ -259,3 +259,13 @@ def test_refine_refuses_an_aid_not_in_ned(tmp_path, capsys, convert, problem):
     err = capsys.readouterr().err
     assert f"{path}: the velocity aid (vn, ve, vd) is not in NED: " in err and re.search(problem, err), err
     assert not out.exists()
+
+
+def test_refine_warns_of_a_hand_held_prior_with_an_aid(tmp_path, capsys):
+    log = _flight(2, minutes=0.5)
+    path = tmp_path / "aided.csv"
+    write_log_csv(path, log)
+    assert cli.main(["refine", str(path), "--out", str(tmp_path / "c.json"), "--profile", "handheld"]) == 0
+    assert (f"gyrocal: warning: {path}: --profile handheld with a velocity aid: its velocity prior (a motion that "
+            f"returns to rest within a fraction of a second) contradicts the measured velocities; the vehicle profile "
+            f"is the one for an aided log" in capsys.readouterr().err)

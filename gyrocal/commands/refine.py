@@ -159,6 +159,10 @@ def run(args):
     if delay and log.has_vel:
         log = _delay_aid(log, delay)
     profile, evidence = _auto_profile(args, log, init)
+    if profile != "vehicle" and log.has_vel and log.has_mag and args.mag != "off" and not args.quiet:
+        print(f"gyrocal: warning: {args.log}: --profile {profile} with a velocity aid: its velocity prior (a motion "
+              f"that returns to rest within a fraction of a second) contradicts the measured velocities; the "
+              f"vehicle profile is the one for an aided log", file=__import__("sys").stderr)
     noise, rest = noise_from_rest(log, base=PROFILES[profile]())
     changes = {k: getattr(args, k) for k in ("gyro_noise", "bias_rw", "matrix_rw", "acc_noise", "mag_noise",
                                              "vel_std", "vel_tau") if getattr(args, k) is not None}
