@@ -164,7 +164,8 @@ GUARDS = {
 TARGET_MARGIN = 0.3
 TARGET_D_SIGMA = 3.0
 NOT_MET = {
-    "spikes": "15 s after: 1.47 deg against 0.89 (the 200 uT spikes enter the intervals' mean field)",
+    "spikes": "15 s after: 1.47 deg against 0.89: the accelerometer's 30 m/s^2 spikes (the field's alone: 0.59, "
+              "they are rejected); each widens the velocity prior as vigorous motion would",
     "gyro_spikes": "15 s after: 13.9 deg (inclination 4.9); D ends 5.0 % off (15.7 sigma of its start)",
     "stuck_axis": "15 s after: 42 deg (inclination 35): the tilt comes back at about 2 deg/s; D 13.8 % off",
     "taps": "15 s after: 1.20 deg against 0.89 (inclination 0.70): the one-signed shocks' mean is taken as the "
