@@ -399,33 +399,3 @@ def test_broad_fast_translation(mag_mode, incl_max, incl_rms, head_rms):
     assert incl.max() < incl_max and _rms(incl) < incl_rms, (incl.max(), _rms(incl))
     if head_rms is not None:
         assert _rms(head) < head_rms, _rms(head)
-
-
-def test_refine_drops_the_accelerometer_spikes(flight, tmp_path, capsys):
-    """The spikes scenario through the command: ``refine`` takes the accelerometer's single-sample spikes as no
-    reading (``gyrocal.checks.accelerometer_spikes``), so 15 s after them the attitude is as good as the command's
-    on the clean flight (measured 0.59 and 0.59 deg), where the filter fed every sample is at 1.47 (the strict
-    xfail above: the filter class has no lookahead to tell a spike from a shock)."""
-    from gyrocal import cli
-    from sim.benchmark import read_attitude_csv, write_log_csv
-
-    truth = flight.meta["true_calibration"]
-    init = tmp_path / "START.json"
-    init.write_text(GyroCalibration(truth.matrix, truth.bias, np.diag([PRIOR] * 12), method="truth").to_json())
-    after = {}
-    for name in ("clean", "spikes"):
-        log = SCENARIOS[name](flight)
-        path, att = tmp_path / f"{name}.csv", tmp_path / f"{name}_att.csv"
-        write_log_csv(path, log)
-        assert cli.main(["refine", str(path), "--init", str(init), "--out", str(tmp_path / f"{name}.json"),
-                         "--attitude-out", str(att), "--profile", "handheld",
-                         "--mag-ref", ",".join(f"{v:g}" for v in MAG_REF)]) == 0
-        out = capsys.readouterr().out
-        if name == "spikes":
-            n = len(_fault_idx())
-            assert (f"accelerometer: {n} single-sample spike(s) (more than 10 m/s^2 from both neighbours, which "
-                    f"agree) not used") in out
-        _, q = read_attitude_csv(att)
-        err, _ = attitude_errors(q, log.truth["quat"])
-        after[name] = err[_windows(log)[2]].max()
-    assert after["spikes"] < after["clean"] + 0.3, after

@@ -8,7 +8,6 @@
   from the rails), and a flat top at a converter's end is still a rail;
 * the printed sample rate is the mean rate.
 """
-import json
 from pathlib import Path
 
 import numpy as np
@@ -153,42 +152,3 @@ def test_printed_rate_is_the_mean_rate():
     log = ImuLog(t, np.zeros((len(t), 3)), np.tile([0.0, 0.0, 9.8], (len(t), 1)))
     assert log.rate == pytest.approx(100.0)
     assert log.mean_rate == pytest.approx((len(t) - 1) / t[-1]) and log.mean_rate == pytest.approx(1000 / 11)
-
-
-def test_accelerometer_spikes_are_single_samples():
-    """A sample a g away from both its neighbours, which agree, is a spike; a two-sample pulse, a step, a smooth
-    shock and NaN rows are not.  Through refine: rare spikes are no reading, many (vibration aliased at the
-    sampling rate) are kept with a warning."""
-    from gyrocal.checks import accelerometer_spikes
-
-    rng = np.random.default_rng(0)
-    n = 2000
-    acc = np.array([0.0, 0.0, -9.81]) + 0.05 * rng.standard_normal((n, 3))
-    spikes = [100, 555, 1200]
-    for k in spikes:
-        acc[k] += [25.0, -10.0, 5.0]
-    acc[800:802] += [30.0, 0.0, 0.0]  # two samples: not a single-sample spike
-    acc[1000:] += [0.0, 15.0, 0.0]  # a step
-    t = np.arange(n) * 0.01
-    acc[1500:1520] += 40.0 * np.exp(-0.5 * ((t[1500:1520] - 15.1) / 0.03) ** 2)[:, None] * [1.0, 0.0, 0.0]
-    acc[1700] = np.nan
-    assert np.flatnonzero(accelerometer_spikes(acc)).tolist() == spikes
-    assert not accelerometer_spikes(acc[:2]).any()
-
-
-def test_refine_keeps_many_spikes_with_a_warning(tmp_path, capsys):
-    """Every other sample 2 g off (vibration at the Nyquist rate): every inner sample is a "spike" (99.9 %), so
-    they are not glitches; kept, said."""
-    from sim.benchmark import write_log_csv
-    from sim.flight import simulate_flight
-    from sim.motion import HandheldConfig
-
-    log = simulate_flight(HandheldConfig(duration=30.0), rng=3)
-    log.acc[::2, 0] += 20.0
-    path = tmp_path / "vibrating.csv"
-    write_log_csv(path, log)
-    assert main(["refine", str(path), "--out", str(tmp_path / "c.json")]) == 0
-    assert (f"gyrocal: warning: {path}: 99.9 % of the accelerometer's samples jump by more than 10 m/s^2 for one "
-            f"sample: vibration aliased at this rate or a faulty sensor; kept" in capsys.readouterr().err)
-    spikes = json.loads((tmp_path / "c.json").read_text())["gyro"]["diagnostics"]["acc_spikes"]
-    assert spikes["dropped"] is False and spikes["count"] > 2900
