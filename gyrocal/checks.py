@@ -321,29 +321,6 @@ def accelerometer_norm_error(log: ImuLog, gravity=9.80665, rest_s=0.0):
     return float(np.median(np.linalg.norm(acc[fin], axis=1)) / gravity - 1.0), "median"
 
 
-#: m/s^2; a sample this far from the mean of its two neighbours, which agree to half of it, is a spike
-SPIKE_TH = 10.0
-#: share of the samples above which spikes are not glitches but the signal (vibration aliased at the sampling rate)
-SPIKE_MAX_SHARE = 0.01
-
-
-def accelerometer_spikes(acc, threshold=SPIKE_TH):
-    """Single-sample spikes of an accelerometer (``acc`` (N, 3) m/s^2; NaN rows are no reading): samples further than
-    ``threshold`` from the mean of their two neighbours while the neighbours agree to within half of it.  A rigid
-    body's acceleration, through the sensor's anti-alias filter, does not jump by a g for one sample and come back:
-    such a sample is a glitch (a bus error, a clipped shock) and its velocity increment is not the motion's.
-    Returns the boolean mask (N,) (the first and last samples are never spikes)."""
-    a = np.asarray(acc, dtype=float)
-    out = np.zeros(len(a), dtype=bool)
-    if len(a) < 3:
-        return out
-    mid = a[1:-1] - 0.5 * (a[:-2] + a[2:])
-    gap = a[2:] - a[:-2]
-    with np.errstate(invalid="ignore"):
-        out[1:-1] = (np.linalg.norm(mid, axis=1) > threshold) & (np.linalg.norm(gap, axis=1) < 0.5 * threshold)
-    return out
-
-
 def thrust_borne_ratio(t, omega, acc, block_s=1.0, min_tilt_deg=10.0):
     """How far the specific force's direction follows the gyro's tilting, for telling a thrust-borne vehicle (a
     multicopter, an aircraft in coordinated flight: the specific force stays along the body) from a hand-held

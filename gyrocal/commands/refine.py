@@ -155,7 +155,6 @@ def run(args):
         raise UnobservableError(f"{args.log}: no accelerometer data: nothing constrains the attitude or the "
                                 f"calibration", parameters=[], reasons=["no accelerometer data"])
     unit = log.units.get("gyro", "rad/s")
-    log, spikes = _drop_accelerometer_spikes(args, log)
     delay = getattr(args, "vel_aid_delay", 0.0) or 0.0
     if delay and log.has_vel:
         log = _delay_aid(log, delay)
@@ -223,7 +222,6 @@ def run(args):
         # the accelerometer's bias as the filter estimated it, m/s^2, body frame (it reads f + bias)
         "acc_bias": np.asarray(ekf.acc_bias, dtype=float).tolist(),
         "acc_bias_std": np.asarray(res["acc_bias_std"][-1], dtype=float).tolist(),
-        "acc_spikes": spikes,
         "vel_aid_updates": counts["vel"],
         "vel_aid_unreferenced": counts["vel_unreferenced"],
     })
@@ -308,38 +306,6 @@ def run(args):
         marks.append((time.perf_counter(), time.process_time()))  # report
         _print_timings(marks)
     return 0
-
-
-def _drop_accelerometer_spikes(args, log):
-    """(log, {"count", "share", "dropped"}): the accelerometer's single-sample spikes (:func:`gyrocal.checks.
-    accelerometer_spikes`) taken as no reading (NaN: the filter and the smoother bridge them) when they are rare
-    (at most :data:`~gyrocal.checks.SPIKE_MAX_SHARE` of the samples); more are the signal (vibration aliased at
-    this rate) and are kept, with a warning.  The input log is not changed."""
-    import dataclasses
-    import sys
-
-    import numpy as np
-
-    from ..checks import SPIKE_MAX_SHARE, SPIKE_TH, accelerometer_spikes
-
-    mask = accelerometer_spikes(log.acc)
-    n = int(mask.sum())
-    share = n / max(len(log), 1)
-    info = {"count": n, "share": share, "dropped": bool(n and share <= SPIKE_MAX_SHARE)}
-    if not n:
-        return log, info
-    if info["dropped"]:
-        acc = log.acc.copy()
-        acc[mask] = np.nan
-        if not args.quiet:
-            print(f"accelerometer: {n} single-sample spike(s) (more than {SPIKE_TH:g} m/s^2 from both neighbours, "
-                  f"which agree) not used")
-        return dataclasses.replace(log, acc=acc), info
-    if not args.quiet:
-        print(f"gyrocal: warning: {args.log}: {100 * share:.1f} % of the accelerometer's samples jump by more than "
-              f"{SPIKE_TH:g} m/s^2 for one sample: vibration aliased at this rate or a faulty sensor; kept",
-              file=sys.stderr)
-    return log, info
 
 
 def _delay_aid(log, delay):
