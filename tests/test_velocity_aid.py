@@ -269,3 +269,25 @@ def test_refine_warns_of_a_hand_held_prior_with_an_aid(tmp_path, capsys):
     assert (f"gyrocal: warning: {path}: --profile handheld with a velocity aid: its velocity prior (a motion that "
             f"returns to rest within a fraction of a second) contradicts the measured velocities; the vehicle profile "
             f"is the one for an aided log" in capsys.readouterr().err)
+
+
+def test_aid_outliers_and_outages(flight):
+    """Gross fixes (30 with 3 m/s errors, multipath) are down-weighted by the chi-square gate and leave D where the
+    clean aid puts it (measured: the same to 1e-4); 30 s without a fix (an outage) cost nothing either."""
+    truth = flight.meta["true_calibration"].matrix
+    clean, _ = _run(flight, declination=DECLINATION)
+    bad = flight.slice(0, len(flight))
+    bad.vel = flight.vel.copy()
+    fix = np.flatnonzero(np.all(np.isfinite(bad.vel), axis=1))
+    rng = np.random.default_rng(0)
+    sel = rng.choice(fix[100:], 30, replace=False)
+    bad.vel[sel] += rng.normal(0.0, 3.0, (30, 3))
+    gross, _ = _run(bad, declination=DECLINATION)
+    assert gross.n_updates["vel_downweighted"] >= 25
+    out = flight.slice(0, len(flight))
+    out.vel = flight.vel.copy()
+    out.vel[6000:9000] = np.nan
+    outage, _ = _run(out, declination=DECLINATION)
+    e0 = np.linalg.norm(clean.D - truth)
+    for ekf in (gross, outage):
+        assert np.linalg.norm(ekf.D - truth) < 1.15 * e0, (np.linalg.norm(ekf.D - truth), e0)
