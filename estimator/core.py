@@ -7,7 +7,7 @@ tuning constant in one array ``p`` (:data:`PARAMS`, filled from :class:`estimato
 :class:`estimator.config.EKFOptions`).  Frames and units: world NED, body = sensor frame; ``q`` body->NED,
 scalar first; gyro in its output unit, accelerometer m/s^2, magnetometer any unit, time s.
 
-Error state (33), the state of ``P``::
+Error state (34), the state of ``P``::
 
     eps (0:3)    world-frame attitude error, rad:      q_true = exp(eps) ⊗ q
     v   (3:6)    world-frame velocity, m/s (NED)
@@ -113,6 +113,7 @@ NX = 34  #: size of the error state
 ATT, VEL, VCL, MAT, BIA, ACB, ACM = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 18), slice(18, 21),
                                      slice(21, 24), slice(25, 34))
 DEC = 24  #: the reference field's heading error
+CAL_FIRST, CAL_END = MAT.start, ACB.stop  #: D, b and the accelerometer's bias: what a held update does not change
 N_CONSIDER = 25  #: error states from here on are consider states: never updated
 
 #: name -> size of each field of the state vector ``s``, in order.
@@ -452,6 +453,15 @@ def accumulate(s, p, acc, has_acc, mag, has_mag, dt):
 
 # ---------------------------------------------------------------------------------------------- updates
 @njit(cache=_CACHE)
+def _rotate_z(x, c, sn):
+    """The NED vector ``x`` (a view of 3 numbers) turned in place about down by the angle whose cosine and sine
+    are ``c``, ``sn``."""
+    x0, x1 = x[0], x[1]
+    x[0] = c * x0 - sn * x1
+    x[1] = sn * x0 + c * x1
+
+
+@njit(cache=_CACHE)
 def _inject(s, dx):
     """Apply the error-state estimate ``dx`` (NX) to the nominal state and reset the covariance."""
     q = s[O_q:O_q + 4]
@@ -468,9 +478,7 @@ def _inject(s, dx):
     if dx[DEC] != 0.0:  # the reference field's heading (and the first field's and the candidate's, same frame)
         c, sn = math.cos(dx[DEC]), math.sin(dx[DEC])
         for o in (O_mag_ref, O_mag_home, O_mag_cand):
-            x0, x1 = s[o], s[o + 1]
-            s[o] = c * x0 - sn * x1
-            s[o + 1] = sn * x0 + c * x1
+            _rotate_z(s[o:o + 3], c, sn)
     P = s[O_P:O_P + NX * NX].reshape((NX, NX))
     G = np.eye(3)
     G[0, 1] = -0.5 * dx[2]
@@ -806,7 +814,9 @@ def close_interval(s, p):
     # with a velocity aid, a heading still far from known turns the accelerometer's horizontal increments against
     # the aid's velocities by more than the error state's linearisation holds: until it is known, the
     # accelerometer and the aid correct attitude and velocity only (D, b and the accelerometer's bias held)
-    hold_cal = s[O_dec_open] > 0.5 and P[2, 2] > p[P_aid_heading_hold] ** 2
+    cal_mask = np.ones(NX, dtype=np.bool_)
+    if s[O_dec_open] > 0.5 and P[2, 2] > p[P_aid_heading_hold] ** 2:
+        cal_mask[CAL_FIRST:CAL_END] = False
     # Ornstein-Uhlenbeck velocity step
     phi = math.exp(-T / p[P_vel_tau])
     for i in range(3, 6):
@@ -835,10 +845,7 @@ def close_interval(s, p):
             for j in range(9):
                 H[i, 25 + j] = s[O_acc_G + 9 * i + j]
         R = np.eye(3) * (p[P_acc_noise] ** 2 * s[O_acc_dt2] + (p[P_acc_bias] * Ta) ** 2)
-        mask = np.ones(NX, dtype=np.bool_)
-        if hold_cal:
-            mask[9:24] = False
-        nis, down = _kalman_update(s, H, y, R, mask, p[P_chi2_acc])
+        nis, down = _kalman_update(s, H, y, R, cal_mask, p[P_chi2_acc])
         # the motion's intensity, estimated from the innovations (covariance matching): the velocity prior's
         # driving noise is scaled by the recent mean NIS per dimension, never below the prior's own
         if p[P_motion_tau] > 0.0:
@@ -875,10 +882,7 @@ def close_interval(s, p):
             H[i, 3 + i] = 1.0
             y[i] = s[O_vel_aid + i] + s[O_vel_aid_dv + i] - s[O_v + i]
         R = np.eye(3) * p[P_vel_aid_std] ** 2
-        mask = np.ones(NX, dtype=np.bool_)
-        if hold_cal:
-            mask[9:24] = False
-        nis, down = _kalman_update(s, H, y, R, mask, p[P_chi2_acc])
+        nis, down = _kalman_update(s, H, y, R, cal_mask, p[P_chi2_acc])
         s[O_last_vel_nis] = nis
         s[O_vel_aid_pending] = 0.0
         flags |= F_VEL
@@ -955,9 +959,7 @@ def _turn_world(s, angle):
     quat_mul_into(q, math.cos(0.5 * angle), 0.0, 0.0, math.sin(0.5 * angle), q[0], q[1], q[2], q[3])
     c, sn = math.cos(angle), math.sin(angle)
     for o in (O_mag_ref, O_mag_home, O_mag_cand, O_v, O_v_c, O_align_prev):
-        x0, x1 = s[o], s[o + 1]
-        s[o] = c * x0 - sn * x1
-        s[o + 1] = sn * x0 + c * x1
+        _rotate_z(s[o:o + 3], c, sn)
 
 
 @njit(cache=_CACHE)
@@ -1135,9 +1137,7 @@ def _turn_rows(out_q, out_v, k, angle):
         quat_mul_into(q, cw, 0.0, 0.0, sw, out_q[i, 0], out_q[i, 1], out_q[i, 2], out_q[i, 3])
         for j in range(4):
             out_q[i, j] = q[j]
-        x0, x1 = out_v[i, 0], out_v[i, 1]
-        out_v[i, 0] = c * x0 - sn * x1
-        out_v[i, 1] = sn * x0 + c * x1
+        _rotate_z(out_v[i], c, sn)
 
 
 @njit(cache=_CACHE)
