@@ -277,6 +277,18 @@ def rest_intervals(t, gyro, acc, D, b, knots, th_gyr, th_acc, min_t, tau):
     return (bad[knots[1:] + 1] - bad[knots[:-1]]) == 0
 
 
+def world_velocity_integral(t, q, acc, gravity):
+    """``(a, V)``: the world-frame acceleration ``a_i = R(q_i) f_i + g_ned`` (N, 3) m/s^2 of the samples (``q``
+    body->NED, ``f`` the bias-corrected specific force; NaN rows, no reading, count as 0) and its integral
+    ``V_k = sum_{0 < i <= k} a_i dt_i`` (N, 3) m/s, sample ``i`` holding over ``(t[i-1], t[i]]`` (the EKF's
+    convention): the accelerometer's velocity change between samples ``j`` and ``k`` is ``V_k - V_j``."""
+    a = np.nan_to_num(qt.rotate(q, acc))
+    a[:, 2] += gravity
+    inc = np.zeros_like(a)
+    inc[1:] = a[1:] * np.diff(t)[:, None]
+    return a, np.cumsum(inc, axis=0)
+
+
 def aid_at_knots(t, q, acc, vel, knots, gravity):
     """A velocity aid at the knots: for knot ``k`` >= 1, the last aid sample ``j`` in ``(knots[k-1], knots[k]]``
     carried to the knot by the accelerometer, ``vel[j] + sum_{j < i <= knots[k]} (R(q_i) f_i + g_ned) dt_i`` (the
@@ -288,11 +300,7 @@ def aid_at_knots(t, q, acc, vel, knots, gravity):
     fix = np.flatnonzero(np.all(np.isfinite(vel), axis=1))
     if K < 2 or not len(fix):
         return out, has
-    fw = np.nan_to_num(qt.rotate(q, acc))
-    fw[:, 2] += gravity
-    inc = np.zeros_like(fw)
-    inc[1:] = fw[1:] * np.diff(t)[:, None]
-    cum = np.cumsum(inc, axis=0)
+    _, cum = world_velocity_integral(t, q, acc, gravity)
     pos = np.searchsorted(fix, knots[1:], side="right") - 1
     j = fix[np.maximum(pos, 0)]
     has = (pos >= 0) & (j > knots[:-1])

@@ -26,6 +26,7 @@ import os
 
 import numpy as np
 
+from estimator.preintegration import world_velocity_integral
 from initcal import quaternion as qt
 from initcal.errors import InputError
 from initcal.imulog import ImuLog
@@ -385,10 +386,8 @@ def velocity_aid_lag(t, quat, acc, vel, gravity=9.80665, max_lag=0.5, step=0.005
     fix = np.flatnonzero(np.all(np.isfinite(vel), axis=1))
     if len(fix) < 21:
         return float("nan"), float("nan"), float("nan"), float("nan"), max(len(fix) - 1, 0)
-    aw = qt.rotate(np.asarray(quat, dtype=float), np.nan_to_num(np.asarray(acc, dtype=float)))
-    aw[:, 2] += gravity
     # the integral of a sample-and-hold specific force (sample i holds over (t[i-1], t[i]]), as a function of time
-    cum = np.concatenate([[np.zeros(3)], np.cumsum(aw[1:] * np.diff(t)[:, None], axis=0)])
+    aw, cum = world_velocity_integral(t, np.asarray(quat, dtype=float), np.asarray(acc, dtype=float), gravity)
     dv = np.diff(vel[fix], axis=0)
     t0, t1 = t[fix[:-1]], t[fix[1:]]
     inside = (t0 - max_lag >= t[0]) & (t1 + max_lag <= t[-1])
@@ -417,9 +416,7 @@ def _fix_pairs(t, quat, acc, vel, gravity, spacing=1.0):
     fix = np.flatnonzero(np.all(np.isfinite(vel), axis=1))
     slot = np.floor((t[fix] - t[fix[0]]) / spacing)
     fix = fix[np.r_[True, np.diff(slot) > 0]]
-    aw = qt.rotate(np.asarray(quat, dtype=float), np.nan_to_num(np.asarray(acc, dtype=float)))
-    aw[:, 2] += gravity
-    cum = np.concatenate([[np.zeros(3)], np.cumsum(aw[1:] * np.diff(t)[:, None], axis=0)])
+    _, cum = world_velocity_integral(t, np.asarray(quat, dtype=float), np.asarray(acc, dtype=float), gravity)
     return np.diff(vel[fix], axis=0), cum[fix[1:]] - cum[fix[:-1]]
 
 
