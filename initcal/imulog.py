@@ -24,13 +24,20 @@ from .errors import InputError
 MAX_AID_SPEED = 350.0
 
 
-def nearest_rows(t, times):
-    """Index of the sample of ``t`` (s, increasing) nearest each of ``times`` (s; ties to the earlier): where a
-    reading taken at its own time goes on the gyro's time line."""
+def readings_on_rows(t, times, values):
+    """Readings taken at their own ``times`` (s) put on the gyro's time line ``t`` (s, increasing): each on the
+    row nearest its time (ties to the earlier; a later reading on the same row wins), those outside
+    ``[t[0], t[-1]]`` left out.  Returns (len(t), width) with NaN on the rows without a reading."""
     t = np.asarray(t, dtype=float)
     times = np.asarray(times, dtype=float)
+    values = np.asarray(values, dtype=float)
+    out = np.full((len(t), values.shape[1]), np.nan)
+    inside = (times >= t[0]) & (times <= t[-1])
+    times, values = times[inside], values[inside]
     rows = np.clip(np.searchsorted(t, times), 1, len(t) - 1)
-    return np.where(np.abs(t[rows - 1] - times) <= np.abs(t[rows] - times), rows - 1, rows)
+    rows = np.where(np.abs(t[rows - 1] - times) <= np.abs(t[rows] - times), rows - 1, rows)
+    out[rows] = values
+    return out
 
 @dataclass
 class ImuLog:

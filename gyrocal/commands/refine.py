@@ -315,14 +315,10 @@ def _delay_aid(log, delay):
 
     import numpy as np
 
-    from initcal.imulog import nearest_rows
+    from initcal.imulog import readings_on_rows
 
     fix = np.flatnonzero(np.all(np.isfinite(log.vel), axis=1))
-    rows = nearest_rows(log.t, log.t[fix] - delay)
-    keep = (log.t[fix] - delay >= log.t[0]) & (log.t[fix] - delay <= log.t[-1])
-    vel = np.full_like(log.vel, np.nan)
-    vel[rows[keep]] = log.vel[fix[keep]]
-    return dataclasses.replace(log, vel=vel)
+    return dataclasses.replace(log, vel=readings_on_rows(log.t, log.t[fix] - delay, log.vel[fix]))
 
 
 def _check_aid_frame(args, log, start, noise, ekf_options):

@@ -31,7 +31,7 @@ import os
 import numpy as np
 
 from initcal.errors import InputError
-from initcal.imulog import ImuLog, nearest_rows
+from initcal.imulog import ImuLog, readings_on_rows
 
 
 def _vec(data, prefix):
@@ -80,6 +80,7 @@ def _gnss_velocity(ulog, t):
         stamp = np.asarray(d.data.get("timestamp_sample", d.data["timestamp"]), dtype=float)
         stamp = np.where(stamp > 0, stamp, np.asarray(d.data["timestamp"], dtype=float))
         tf = stamp * 1e-6 - delay
+        # a fix outside the IMU's span is not one of this log's (a log without any gets no aid at all)
         ok = np.all(np.isfinite(v), axis=1) & (tf >= t[0]) & (tf <= t[-1])
         if "vel_ned_valid" in d.data:
             ok &= np.asarray(d.data["vel_ned_valid"]) != 0
@@ -87,10 +88,7 @@ def _gnss_velocity(ulog, t):
             ok &= np.asarray(d.data["fix_type"]) >= 3
         if not ok.any():
             return None, f"{topic} (no valid 3-D fix)", delay
-        rows = nearest_rows(t, tf[ok])
-        vel = np.full((len(t), 3), np.nan)
-        vel[rows] = v[ok]  # in time order: a later fix on the same row wins
-        return vel, topic, delay
+        return readings_on_rows(t, tf[ok], v[ok]), topic, delay
     return None, "none", delay
 
 
