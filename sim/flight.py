@@ -186,13 +186,7 @@ def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration |
     # the accelerometer's own errors: it reads true_acc_matrix @ (f + true_acc_bias + noise)
     log.meta["true_acc_bias"], log.meta["true_acc_matrix"] = acc_b, acc_m
     if mag_wander > 0 and log.mag is not None:
-        dt = np.diff(log.t, prepend=log.t[0])
-        phi = np.exp(-dt / mag_wander_tau)
-        kick = mag_wander * np.sqrt(1.0 - phi**2) * rng.standard_normal(len(dt))
-        psi = np.empty(len(dt))
-        psi[0] = mag_wander * rng.standard_normal()
-        for k in range(1, len(dt)):
-            psi[k] = phi[k] * psi[k - 1] + kick[k]
+        psi = ou_path(log.t, mag_wander, mag_wander_tau, rng, 1)[:, 0]
         q = log.truth["quat"]
         m_world = qt.rotate(q, log.mag)
         c, s_ = np.cos(psi), np.sin(psi)
@@ -203,6 +197,22 @@ def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration |
         log.vel = gnss_velocity(log, gnss_rate, gnss_noise, gnss_wander, gnss_wander_tau, rng)
     log.meta["flight"] = cfg
     return log
+
+
+def ou_path(times, std, tau, rng, width):
+    """A stationary Ornstein-Uhlenbeck process of ``std`` and correlation time ``tau`` (s) sampled at ``times`` (s),
+    (len(times), width) independent columns: an error that wanders (a receiver's velocity error, an indoor
+    field's heading)."""
+    times = np.asarray(times, dtype=float)
+    out = np.empty((len(times), width))
+    if not len(times):
+        return out
+    out[0] = std * rng.standard_normal(width)
+    phi = np.exp(-np.diff(times) / tau)
+    kick = std * np.sqrt(1.0 - phi**2)[:, None] * rng.standard_normal((len(times) - 1, width))
+    for k in range(1, len(times)):
+        out[k] = phi[k - 1] * out[k - 1] + kick[k - 1]
+    return out
 
 
 def gnss_velocity(log, rate, noise, wander, wander_tau, rng):
@@ -218,13 +228,7 @@ def gnss_velocity(log, rate, noise, wander, wander_tau, rng):
         v_true = np.vstack([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
         log.truth["velocity"] = v_true
     fix = np.flatnonzero(np.diff(np.floor((t - t[0]) * rate + 1e-9), prepend=-1.0) > 0)
-    err = np.empty((len(fix), 3))
-    e = wander * rng.standard_normal(3)
-    for j in range(len(fix)):
-        if j:
-            phi = np.exp(-(t[fix[j]] - t[fix[j - 1]]) / wander_tau)
-            e = phi * e + wander * np.sqrt(1.0 - phi**2) * rng.standard_normal(3)
-        err[j] = e
+    err = ou_path(t[fix], wander, wander_tau, rng, 3)
     vel = np.full((len(t), 3), np.nan)
     vel[fix] = v_true[fix] + err + noise * rng.standard_normal((len(fix), 3))
     return vel
