@@ -291,3 +291,16 @@ def test_aid_outliers_and_outages(flight):
     e0 = np.linalg.norm(clean.D - truth)
     for ekf in (gross, outage):
         assert np.linalg.norm(ekf.D - truth) < 1.15 * e0, (np.linalg.norm(ekf.D - truth), e0)
+
+
+def test_auto_profile_is_vehicle_for_an_aided_log_without_a_field(tmp_path, capsys):
+    """The aid is used without a magnetometer too (once it has aligned the heading), so an aided hand-held log
+    without one is refined under the vehicle profile, as an aided log with one is."""
+    from sim.motion import HandheldConfig
+
+    log = simulate_flight(HandheldConfig(duration=30.0), rng=4, gnss_rate=5.0, with_mag=False)
+    path, out = tmp_path / "aided.csv", tmp_path / "c.json"
+    write_log_csv(path, log)
+    assert cli.main(["refine", str(path), "--out", str(out)]) == 0
+    assert "profile: vehicle (the log has a velocity aid" in capsys.readouterr().out
+    assert json.loads(out.read_text())["gyro"]["diagnostics"]["profile_evidence"] == {"velocity_aid": True}

@@ -159,7 +159,7 @@ def run(args):
     if delay and log.has_vel:
         log = _delay_aid(log, delay)
     profile, evidence = _auto_profile(args, log, init)
-    if profile != "vehicle" and log.has_vel and log.has_mag and args.mag != "off" and not args.quiet:
+    if profile != "vehicle" and log.has_vel and not args.quiet:
         print(f"gyrocal: warning: {args.log}: --profile {profile} with a velocity aid: its velocity prior (a motion "
               f"that returns to rest within a fraction of a second) contradicts the measured velocities; the "
               f"vehicle profile is the one for an aided log", file=__import__("sys").stderr)
@@ -387,7 +387,7 @@ def _auto_profile(args, log, init):
 
     if args.profile != "auto":
         return args.profile, {"given": True}
-    if log.has_vel and log.has_mag and args.mag != "off":
+    if log.has_vel:
         if not args.quiet:
             print("profile: vehicle (the log has a velocity aid: it measures the velocity that the hand-held "
                   "profile's prior would bound)")
