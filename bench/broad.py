@@ -26,6 +26,9 @@ table is a real error against magnetic north.
 
 Split: settings may be chosen on the TUNING trials 02, 07, 16, 25, 32 (the five used by every session so far)
 and are reported on the HELD-OUT trials 05, 10, 15, 27, 30, 34; means are printed for each group and for all.
+``--data DIR`` (repeatable) adds the trials of another folder, e.g. the rest of BROAD's 39 from
+github.com/dlaidig/broad ``data_hdf5/``: a trial in neither list is marked N (NEW: in no folder any session
+has had; no setting was chosen or checked on it) and gets its own mean.
 Targets (issue #11): the mean total RMSE below VQF 9D's, no trial more than 2 deg worse than VQF 9D, none above
 10 deg; the smoother's mean no worse than offline VQF's.  BROAD's gyro is factory-calibrated, so the refined D
 should stay within about 2 % of I: the second table gives its diagonal and ``max |D - I|`` from CAL2.json.
@@ -34,7 +37,7 @@ VQF results are cached per trial in bench/results/.cache (keyed by the file's si
 ``--jobs 2`` runs two trials at once (each subprocess one BLAS thread).
 
     python bench/broad.py [--jobs 2] [--trials 02,05] [--no-smoother] [--extra-args="--mag heading"]
-                          [--keep DIR] [--out bench/results/ekf_broad.txt]
+                          [--data DIR ...] [--keep DIR] [--out bench/results/ekf_broad.txt]
 """
 from __future__ import annotations
 
@@ -183,7 +186,7 @@ def error_table(results):
     lines = [head, f"{'':32s}" + "   total/head/incl" * len(ESTIMATORS)]
     for r in results:
         cells = " ".join("{:5.2f}/{:5.2f}/{:4.2f}".format(*_errs(r, n)) for n in ESTIMATORS)
-        split = "T" if r["trial"] in TUNING else "H"
+        split = "T" if r["trial"] in TUNING else "H" if r["trial"] in HELD_OUT else "N"
         lines.append(f"{r['trial']:2s} {split:2s} {r['class'][:26]:26s} {cells}  {flags(r)}")
     return lines
 
@@ -191,7 +194,8 @@ def error_table(results):
 def mean_lines(results):
     """Means of each estimator over the TUNING, HELD-OUT and all trials (failed runs left out and counted)."""
     lines = []
-    for label, members in (("TUNING", TUNING), ("HELD-OUT", HELD_OUT), ("ALL", None)):
+    new = tuple(r["trial"] for r in results if r["trial"] not in TUNING + HELD_OUT)
+    for label, members in (("TUNING", TUNING), ("HELD-OUT", HELD_OUT), ("NEW", new), ("ALL", None)):
         rs = [r for r in results if members is None or r["trial"] in members]
         if not rs:
             continue
@@ -246,6 +250,7 @@ def summary_lines(results):
 
 
 def header(a, files):
+    new = [os.path.basename(f)[:2] for f in files if os.path.basename(f)[:2] not in TUNING + HELD_OUT]
     extra = " " + " ".join(a.extra_args) if a.extra_args else ""
     return [f"BROAD, {len(files)} trials, {code_version()}; `gyrocal refine TRIAL.hdf5 --out CAL2.json "
             f"--attitude-out ATT.csv{extra}` (EKF) and the same with --smoother"
@@ -253,7 +258,9 @@ def header(a, files):
             "RMSE over the movement phase, degrees, total/heading/inclination; no heading offset removed (BROAD's "
             "convention: the truth's ENU north is magnetic north).",
             f"T = TUNING trial ({', '.join(TUNING)}: settings may be chosen there), H = HELD-OUT "
-            f"({', '.join(HELD_OUT)}).", *([a.note] if a.note else []), ""]
+            f"({', '.join(HELD_OUT)})"
+            + (", N = NEW (in no session's data: " + ", ".join(new) + ")" if new else "") + ".",
+            *([a.note] if a.note else []), ""]
 
 
 def main(argv=None):
@@ -261,9 +268,11 @@ def main(argv=None):
     ap.add_argument("--trials", default=None, help="comma-separated trial numbers (default all), e.g. 02,05")
     ap.add_argument("--no-smoother", action="store_true", help="skip the --smoother runs")
     ap.add_argument("--keep", metavar="DIR", default=None, help="keep each run's CAL2.json / ATT.csv under DIR")
+    ap.add_argument("--data", action="append", default=[], metavar="DIR",
+                    help="another folder of BROAD trials (repeatable); ../shared/data/broad is always read")
     add_common_options(ap, os.path.join(RESULTS, "ekf_broad.txt"))
     a = ap.parse_args(argv)
-    files = sorted(glob.glob(os.path.join(DATA, "*.hdf5")))
+    files = sorted((f for d in [DATA, *a.data] for f in glob.glob(os.path.join(d, "*.hdf5"))), key=os.path.basename)
     if a.trials:
         want = set(a.trials.split(","))
         files = [f for f in files if os.path.basename(f)[:2] in want]

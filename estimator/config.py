@@ -177,6 +177,12 @@ class EKFOptions:
         sigma of the filter's heading and the sensor noise) is disturbed too (mode heading);
     mag_bad_share: an interval is disturbed when more than this share of its samples, each on its own, fails
         the norm or dip test (a short disturbance averages into a mean that passes);
+    mag_clear_time: s; after a disturbed interval the field is used again only once it has passed for this long
+        without a break: a magnet that moves with the sensor adds a body-fixed field whose sum with the Earth's
+        passes the norm and dip test in some orientations (with a wrong heading), for a fraction of a turn of a
+        hand's rotation at 1-3 rad/s; 2 s is several such turns.  Chosen from that, not fitted: on BROAD's
+        tuning trials it changes the EKF's mean by +0.01 deg (no tuning trial has such a magnet: 32's 1 cm one
+        is never passed); bench/broad.py gives the held-out and new trials;
     mag_heading_reject_time: s; a field that keeps the first field's norm and dip (every sample) but whose
         heading the filter has rejected without a break for this long means the filter's heading drifted while
         the field was disturbed: its heading variance is re-opened by the disagreement and the field used as an
@@ -225,6 +231,7 @@ class EKFOptions:
     mag_heading_th: float = 10.0
     mag_heading_reject_time: float = 10.0
     mag_bad_share: float = 0.2
+    mag_clear_time: float = 2.0
     declination: float | None = None
     aid_heading_hold: float = 10.0
     align_heading_std: float = 3.0

@@ -84,12 +84,14 @@ Per update interval of length ``T`` (:func:`close_interval`):
   (``EKFOptions.declination``) turns the world frame by it at once.  A new reference field accepted later
   inherits the attitude's heading error (``dpsi = eps_z``).
   A field is *disturbed* when its norm or dip leaves the reference's by ``mag_norm_th`` (relative) or
-  ``mag_dip_th`` (the interval's mean, or more than ``mag_bad_share`` of its samples each; an interval that
-  passes is used with the mean of its passing samples, so a lone spike does not enter it); it is then not
+  ``mag_dip_th`` (the interval's mean, or more than ``mag_bad_share`` of its samples each; an interval with
+  fewer such samples is judged and used by the mean of the others, so a lone spike does not enter it); it is then not
   used, for at most ``mag_max_rejection_time`` s of rejection, after which it is used with its noise multiplied
   by ``mag_rejection_factor`` and without changing D or b.  A new field is accepted as the reference after it
   has been steady (norm and dip) for ``mag_new_time`` s of rotation faster than ``mag_new_min_gyr``; the first
-  reference, or a return to it, is recognised at once.
+  reference, or a return to it, is recognised at once, but used only once it has passed for ``mag_clear_time`` s
+  without a break (a magnet that moves with the sensor adds a body-fixed field whose sum with the Earth's passes
+  the norm and dip test in some orientations, with a wrong heading).
 
 After each update (``dx = K y``): ``q <- exp(dx_eps) ⊗ q``, ``v, v_c, D, b += dx``, ``P <- G P G^T`` with
 ``G = I + 0.5 [dx_eps]x`` on the attitude block.  Joseph form throughout.
@@ -133,7 +135,7 @@ _FIELDS = [
     ("motion_scale", 1), ("acc_y_mean", 3), ("rest_lp_w", 3), ("rest_lp_a", 3), ("rest_time", 1), ("rest_seeded", 1),
     # magnetic reference (NED vectors, magnetometer unit) and disturbance bookkeeping (s)
     ("mag_ref", 3), ("mag_home", 3), ("mag_cand", 3), ("mag_cand_time", 1), ("mag_reject_time", 1), ("mag_disagree_time", 1),
-    ("mag_disturbed", 1),
+    ("mag_disturbed", 1), ("mag_clearing", 1), ("mag_clear_time", 1),
     # start-up: gyro-propagated provisional frame, its sums
     ("phase", 1), ("t_last", 1), ("t_last_set", 1), ("init_time", 1), ("init_acc", 3), ("init_acc_n", 1), ("init_accg", 3), ("init_accg_n", 1), ("init_mag", 3), ("init_mag_n", 1), ("init_mag_buf", 3 * 128),
     # counters
@@ -158,7 +160,7 @@ PARAMS = ["gyro_noise", "matrix_rw", "bias_rw", "acc_noise", "acc_bias", "vel_st
           "mag_max_rejection_time", "mag_rejection_factor", "mag_ref_tau", "rest_th_gyr", "rest_th_acc",
           "rest_min_t", "rest_tau", "rest_rate_std", "zupt_std", "init_time", "init_tilt_std",
           "init_heading_std", "max_open_time", "mag_learns_matrix", "mag_heading_th", "mag_heading_reject_time", "mag_bad_share", "motion_tau",
-          "acc_offset_rw", "gap_ang_acc", "nominal_dt", "vel_aid_std", "declination", "declination_std", "aid_heading_hold", "align_heading_std"]
+          "acc_offset_rw", "gap_ang_acc", "nominal_dt", "vel_aid_std", "declination", "declination_std", "aid_heading_hold", "align_heading_std", "mag_clear_time"]
 PI = {name: i for i, name in enumerate(PARAMS)}
 
 # flags of an update interval (``last_flags`` and the batch result's ``flags``): bit values
@@ -696,6 +698,26 @@ def _mag_update(s, p, mw, n, forced, window=0.0):
 
 
 @njit(cache=_CACHE)
+def _sustained_disturbance(s, p, norm, dip, ref, home, few_bad, n_good):
+    """True when a disturbed interval is the field's own evidence of a disturbance that may last (then the field
+    must pass for ``mag_clear_time`` before it is used again): not a few lone spikes (the mean of the interval's
+    other samples passes), and its norm off, or its dip off while the attitude is known better than the dip
+    threshold in every direction (after a dropout the attitude's own error, over the interval before this
+    update, can put the world-frame dip off)."""
+    thn, thd = p[P_mag_norm_th], p[P_mag_dip_th]
+    if few_bad and n_good > 0:
+        g = np.empty(3)
+        for i in range(3):
+            g[i] = s[O_mag_good + i] / n_good
+        norm, dip, _ = field_norm_dip(g)
+        if same_field(norm, dip, ref, thn, thd) or same_field(norm, dip, home, thn, thd):
+            return False
+    rn, _, _ = field_norm_dip(ref)
+    Pm = s[O_P:O_P + NX * NX].reshape((NX, NX))
+    return abs(norm - rn) > thn * rn or math.sqrt(max(Pm[0, 0], Pm[1, 1], Pm[2, 2])) < thd
+
+
+@njit(cache=_CACHE)
 def _mag_step(s, p, flags):
     """Disturbance detection and the magnetometer update of the closing interval; returns the flags."""
     n = s[O_mag_n]
@@ -705,21 +727,33 @@ def _mag_step(s, p, flags):
     for i in range(3):
         mw[i] = s[O_mag_sum + i] / n
     T = s[O_T]
+    few_bad = s[O_mag_bad] <= p[P_mag_bad_share] * n
+    n_good = n - s[O_mag_bad]
     norm, dip, _ = field_norm_dip(mw)
     ref = s[O_mag_ref:O_mag_ref + 3]
     home = s[O_mag_home:O_mag_home + 3]
     rn, rd, _ = field_norm_dip(ref)
     thn, thd = p[P_mag_norm_th], p[P_mag_dip_th]
     is_home = same_field(norm, dip, home, thn, thd)
-    disturbed = not same_field(norm, dip, ref, thn, thd) or s[O_mag_bad] > p[P_mag_bad_share] * n
+    disturbed = not same_field(norm, dip, ref, thn, thd) or not few_bad
     if disturbed:
         if is_home:
             for i in range(3):  # the first (home) field is back: it is the reference again, heading and all
                 ref[i] = home[i]
             disturbed = False
+    if disturbed and _sustained_disturbance(s, p, norm, dip, ref, home, few_bad, n_good):
+        s[O_mag_clearing] = 1.0
+        s[O_mag_clear_time] = 0.0
+    elif not disturbed and s[O_mag_clearing] > 0.5:
+        # after a disturbed field the field must pass for mag_clear_time before it is used again: a magnet that
+        # moves with the sensor passes the norm and dip test in some orientations, with a wrong heading
+        s[O_mag_clear_time] += T
+        if s[O_mag_clear_time] >= p[P_mag_clear_time]:
+            s[O_mag_clearing] = 0.0
+        else:
+            disturbed = True
     if not disturbed:
-        n_good = n - s[O_mag_bad]
-        if n_good > 0 and s[O_mag_bad] <= p[P_mag_bad_share] * n:
+        if n_good > 0 and s[O_mag_bad] > 0 and few_bad:
             # the interval passed with a few samples off (spikes): its update uses the mean of the others
             for i in range(3):
                 mw[i] = s[O_mag_good + i] / n_good
@@ -727,6 +761,9 @@ def _mag_step(s, p, flags):
             n = n_good
         # a field with the reference's norm and dip whose heading fails the chi-square test is disturbed too
         disturbed = _mag_update(s, p, mw, n, False)
+        if disturbed:  # the heading's own evidence, beyond the filter's heading sigma
+            s[O_mag_clearing] = 1.0
+            s[O_mag_clear_time] = 0.0
     if not disturbed:
         s[O_mag_reject_time] = 0.0
         s[O_mag_disagree_time] = 0.0
@@ -759,7 +796,7 @@ def _mag_step(s, p, flags):
             cand[i] = mw[i]
         s[O_mag_cand_time] = 0.0
     need = p[P_mag_new_first_time] if s[O_n_mag] < 1 else p[P_mag_new_time]
-    if is_home and s[O_mag_bad] <= p[P_mag_bad_share] * n:
+    if is_home and few_bad:
         s[O_mag_disagree_time] += T
     else:
         s[O_mag_disagree_time] = 0.0
