@@ -399,3 +399,25 @@ def test_broad_fast_translation(mag_mode, incl_max, incl_rms, head_rms):
     assert incl.max() < incl_max and _rms(incl) < incl_rms, (incl.max(), _rms(incl))
     if head_rms is not None:
         assert _rms(head) < head_rms, _rms(head)
+
+
+def test_a_magnet_moving_with_the_sensor_is_not_used_when_it_passes_in_some_orientations(flight):
+    """A body-fixed 7 uT along x from A to 60 s (15 % of the field: the sum fails the norm test in most
+    orientations and passes in some, with a heading up to 20 deg wrong; BROAD's attached magnets at 4-5 cm).
+    A field that passed after a disturbance is used only once it has passed for ``mag_clear_time`` (2 s): the
+    field is used in under 5 % of the window's intervals (measured 1 %) and the attitude error stays below
+    1.5 deg (measured 1.04); without the wait (``mag_clear_time=0``) the passes are used (25 %) and the error
+    reaches 3.5 deg."""
+    log = copy.deepcopy(flight)
+    sel = (log.t >= A) & (log.t < 60.0)
+    log.mag[sel] += np.array([7.0, 0.0, 0.0])
+    truth = log.meta["true_calibration"]
+    out = {}
+    for wait in (2.0, 0.0):
+        ekf = GyroCalEKF(GyroCalibration(truth.matrix, truth.bias, np.diag([PRIOR] * 12)), rate=RATE,
+                         mag_ref=MAG_REF, mag_clear_time=wait)
+        res = ekf.run(log)
+        err = attitude_errors(res["quat"], log.truth["quat"])[0]
+        out[wait] = (_frac(res, "mag_used", sel), float(err[sel].max()))
+    assert out[2.0][0] < 0.05 and out[2.0][1] < 1.5, out
+    assert out[0.0][0] > 0.15 and out[0.0][1] > 2.5, out
