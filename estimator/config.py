@@ -183,6 +183,10 @@ class EKFOptions:
         hand's rotation at 1-3 rad/s; 2 s is several such turns.  Chosen from that, not fitted: on BROAD's
         tuning trials it changes the EKF's mean by +0.01 deg (no tuning trial has such a magnet: 32's 1 cm one
         is never passed); bench/broad.py gives the held-out and new trials;
+    mag_offset: fit the body-fixed field of a magnet riding with the sensor while a disturbance lasts (a sphere
+        of the reference's norm through the body-frame samples, :func:`estimator.core._fit_offset`'s tests) and,
+        once it explains the field, use the corrected field for the heading (noise of a forced field, D and b
+        held) until the raw field is the Earth's again;
     mag_heading_reject_time: s; a field that keeps the first field's norm and dip (every sample) but whose
         heading the filter has rejected without a break for this long means the filter's heading drifted while
         the field was disturbed: its heading variance is re-opened by the disagreement and the field used as an
@@ -232,6 +236,7 @@ class EKFOptions:
     mag_heading_reject_time: float = 10.0
     mag_bad_share: float = 0.2
     mag_clear_time: float = 2.0
+    mag_offset: bool = True
     declination: float | None = None
     aid_heading_hold: float = 10.0
     align_heading_std: float = 3.0

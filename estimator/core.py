@@ -136,11 +136,15 @@ _FIELDS = [
     # magnetic reference (NED vectors, magnetometer unit) and disturbance bookkeeping (s)
     ("mag_ref", 3), ("mag_home", 3), ("mag_cand", 3), ("mag_cand_time", 1), ("mag_reject_time", 1), ("mag_disagree_time", 1),
     ("mag_disturbed", 1), ("mag_clearing", 1), ("mag_clear_time", 1),
+    # a magnet riding with the sensor: its body-frame field (magnetometer unit), the sums of the sphere fit
+    # (n, m, m m^T upper, |m|^2, |m|^2 m, |m|^4 of the body-frame samples, R m and R with R body->NED at each; those of the disturbed intervals since
+    # the disturbance began, and the open interval's) and the raw field's world-frame sum
+    ("mag_off", 3), ("mag_off_on", 1), ("mag_fit", 27), ("mag_fit_iv", 27), ("mag_raw_sum", 3),
     # start-up: gyro-propagated provisional frame, its sums
     ("phase", 1), ("t_last", 1), ("t_last_set", 1), ("init_time", 1), ("init_acc", 3), ("init_acc_n", 1), ("init_accg", 3), ("init_accg_n", 1), ("init_mag", 3), ("init_mag_n", 1), ("init_mag_buf", 3 * 128),
     # counters
     ("n_samples", 1), ("n_intervals", 1), ("n_acc", 1), ("n_acc_downweighted", 1), ("n_mag", 1),
-    ("n_mag_rejected", 1), ("n_mag_forced", 1), ("n_rest", 1), ("n_mag_new_ref", 1), ("n_vel", 1),
+    ("n_mag_rejected", 1), ("n_mag_forced", 1), ("n_rest", 1), ("n_mag_new_ref", 1), ("n_mag_offsets", 1), ("n_vel", 1),
     ("n_vel_downweighted", 1), ("n_vel_unreferenced", 1),
     # outcome of the last closed interval
     ("last_acc_y", 3), ("last_acc_nis", 1), ("last_mag_y", 3), ("last_mag_nis", 1), ("last_vel_nis", 1), ("last_flags", 1),
@@ -160,7 +164,7 @@ PARAMS = ["gyro_noise", "matrix_rw", "bias_rw", "acc_noise", "acc_bias", "vel_st
           "mag_max_rejection_time", "mag_rejection_factor", "mag_ref_tau", "rest_th_gyr", "rest_th_acc",
           "rest_min_t", "rest_tau", "rest_rate_std", "zupt_std", "init_time", "init_tilt_std",
           "init_heading_std", "max_open_time", "mag_learns_matrix", "mag_heading_th", "mag_heading_reject_time", "mag_bad_share", "motion_tau",
-          "acc_offset_rw", "gap_ang_acc", "nominal_dt", "vel_aid_std", "declination", "declination_std", "aid_heading_hold", "align_heading_std", "mag_clear_time"]
+          "acc_offset_rw", "gap_ang_acc", "nominal_dt", "vel_aid_std", "declination", "declination_std", "aid_heading_hold", "align_heading_std", "mag_clear_time", "mag_offset"]
 PI = {name: i for i, name in enumerate(PARAMS)}
 
 # flags of an update interval (``last_flags`` and the batch result's ``flags``): bit values
@@ -361,6 +365,115 @@ def predict(s, p, u0, u1, u2, dt):
 
 
 @njit(cache=_CACHE)
+def _fit_add(s, m0, m1, m2, R):
+    """Add one body-frame field sample to the open interval's sums of the sphere fit of a magnet riding with
+    the sensor (merged into the fit's when the interval is found disturbed)."""
+    f = s[O_mag_fit_iv:O_mag_fit_iv + 27]
+    q = m0 * m0 + m1 * m1 + m2 * m2
+    f[0] += 1.0
+    f[1] += m0
+    f[2] += m1
+    f[3] += m2
+    f[4] += m0 * m0
+    f[5] += m0 * m1
+    f[6] += m0 * m2
+    f[7] += m1 * m1
+    f[8] += m1 * m2
+    f[9] += m2 * m2
+    f[10] += q
+    f[11] += q * m0
+    f[12] += q * m1
+    f[13] += q * m2
+    f[14] += q * q
+    for i in range(3):
+        f[15 + i] += R[i, 0] * m0 + R[i, 1] * m1 + R[i, 2] * m2
+        for j in range(3):
+            f[18 + 3 * i + j] += R[i, j]
+
+
+@njit(cache=_CACHE)
+def _fit_offset(s, p, radius):
+    """The body-fixed field h of a magnet riding with the sensor, from the samples since the disturbance began.
+
+    Two fits from the sums: the algebraic sphere ``|m|^2 = 2 m.h - c`` (linear in h and ``c = |h|^2 - r^2``,
+    radius free), whose radius must be the reference's norm ``radius`` to half the norm threshold (a field fixed
+    in the world makes a sphere about 0 of another radius); then Gauss-Newton on ``e = |m - h|^2 - radius^2``
+    with the radius known, from the first.  Accepted (h in ``mag_off``, returns True) when at least
+    ``mag_clear_time`` of samples lie on that sphere to a third of the norm threshold (RMS), h's 1-sigma (from
+    the residuals, in its worst direction: the sensor must have turned enough) is below a fifth of it, and h is
+    larger than half of it, and the corrected field is one field in the world frame (its RMS scatter a third of
+    the threshold); a disturbance fixed in the world or one that moves, or too little rotation, fits none of these."""
+    f = s[O_mag_fit:O_mag_fit + 27]
+    n = f[0]
+    if n * p[P_nominal_dt] < p[P_mag_clear_time] or n < 20.0:
+        return False
+    Sm = np.array([f[1], f[2], f[3]])
+    M = np.array([[f[4], f[5], f[6]], [f[5], f[7], f[8]], [f[6], f[8], f[9]]])
+    Sq, Sqm, Sqq = f[10], np.array([f[11], f[12], f[13]]), f[14]
+    N = np.zeros((4, 4))
+    N[:3, :3] = 4.0 * M
+    for i in range(3):
+        N[i, 3] = -2.0 * Sm[i]
+        N[3, i] = -2.0 * Sm[i]
+    N[3, 3] = n
+    if abs(np.linalg.det(N)) < 1e-300:
+        return False
+    x = np.linalg.solve(N, np.array([2.0 * Sqm[0], 2.0 * Sqm[1], 2.0 * Sqm[2], -Sq]))
+    h = x[:3].copy()
+    r2 = h @ h - x[3]
+    thn = p[P_mag_norm_th]
+    if not (r2 > 0.0 and abs(math.sqrt(r2) - radius) <= 0.5 * thn * radius):
+        return False
+    rr = radius * radius
+    sse = 0.0
+    JJ = np.zeros((3, 3))
+    for _ in range(5):
+        hh = h @ h
+        # sum e_i = Sq - n rr - 2 Sm.h + n hh;  J_i = 2 (h - m_i)
+        Se = Sq - n * rr - 2.0 * (Sm @ h) + n * hh
+        Mh = M @ h
+        Je = 2.0 * (h * Se - (Sqm - rr * Sm - 2.0 * Mh + hh * Sm))
+        JJ = 4.0 * (n * np.outer(h, h) - np.outer(h, Sm) - np.outer(Sm, h) + M)
+        if not np.isfinite(JJ).all() or abs(np.linalg.det(JJ)) < 1e-300:
+            return False
+        h = h - np.linalg.solve(JJ, Je)
+    if not np.isfinite(h).all():
+        return False
+    hh = h @ h
+    # sum e_i^2 from the moments: e_i = q_i - 2 m_i.h + (hh - rr)
+    k = hh - rr
+    sse = Sqq - 4.0 * (Sqm @ h) + 2.0 * k * Sq + 4.0 * (h @ (M @ h)) - 4.0 * k * (Sm @ h) + n * k * k
+    var_e = max(sse, 0.0) / max(n - 3.0, 1.0)
+    rms = math.sqrt(var_e) / (2.0 * radius)  # |m - h|^2 - r^2 ~ 2 r (|m - h| - r)
+    JJ = 4.0 * (n * np.outer(h, h) - np.outer(h, Sm) - np.outer(Sm, h) + M)
+    if abs(np.linalg.det(JJ)) < 1e-300:
+        return False
+    worst = np.linalg.eigvalsh(np.linalg.inv(JJ) * var_e)[2]
+    # written so that a NaN anywhere fails
+    if not (rms <= thn * radius / 3.0 and worst <= (0.2 * thn * radius) ** 2 and hh >= (0.5 * thn * radius) ** 2):
+        return False
+    # the corrected field in the world frame, R (m - h), must be one field: a disturbance fixed in the world
+    # that the sphere happens to fit leaves it turning with the sensor.  Its scatter from the sums:
+    # sum |R (m - h)|^2 = sum |m - h|^2, its mean (sum R m - (sum R) h) / n
+    wm = np.empty(3)
+    for i in range(3):
+        wm[i] = (f[15 + i] - (f[18 + 3 * i] * h[0] + f[19 + 3 * i] * h[1] + f[20 + 3 * i] * h[2])) / n
+    scatter = (Sq - 2.0 * (Sm @ h) + n * hh) / n - wm @ wm
+    if not scatter <= (thn * radius) ** 2:
+        return False
+    for i in range(3):
+        s[O_mag_off + i] = h[i]
+    s[O_mag_off_on] = 1.0
+    return True
+
+
+@njit(cache=_CACHE)
+def _fit_reset(s):
+    for i in range(27):
+        s[O_mag_fit + i] = 0.0
+
+
+@njit(cache=_CACHE)
 def accumulate(s, p, acc, has_acc, mag, has_mag, dt):
     """Add one accelerometer and/or magnetometer sample (body frame) to the open interval, in the world frame
     through the current nominal attitude (or to the start-up sums in the start-up phase)."""
@@ -422,9 +535,21 @@ def accumulate(s, p, acc, has_acc, mag, has_mag, dt):
         s[O_acc_since] = 0.0
     s[O_rest_seeded] = 1.0
     if has_mag:
-        mw0 = R[0, 0] * mag[0] + R[0, 1] * mag[1] + R[0, 2] * mag[2]
-        mw1 = R[1, 0] * mag[0] + R[1, 1] * mag[1] + R[1, 2] * mag[2]
-        mw2 = R[2, 0] * mag[0] + R[2, 1] * mag[1] + R[2, 2] * mag[2]
+        m0, m1, m2 = mag[0], mag[1], mag[2]
+        if s[O_phase] >= 1.0 and p[P_mag_offset] > 0.0:
+            if s[O_mag_off_on] > 0.5 or s[O_mag_clearing] > 0.5:
+                _fit_add(s, m0, m1, m2, R)
+            if s[O_mag_off_on] > 0.5:
+                # the raw field's world-frame sum (the magnet's removal shows there) and the corrected sample
+                s[O_mag_raw_sum] += R[0, 0] * m0 + R[0, 1] * m1 + R[0, 2] * m2
+                s[O_mag_raw_sum + 1] += R[1, 0] * m0 + R[1, 1] * m1 + R[1, 2] * m2
+                s[O_mag_raw_sum + 2] += R[2, 0] * m0 + R[2, 1] * m1 + R[2, 2] * m2
+                m0 -= s[O_mag_off]
+                m1 -= s[O_mag_off + 1]
+                m2 -= s[O_mag_off + 2]
+        mw0 = R[0, 0] * m0 + R[0, 1] * m1 + R[0, 2] * m2
+        mw1 = R[1, 0] * m0 + R[1, 1] * m1 + R[1, 2] * m2
+        mw2 = R[2, 0] * m0 + R[2, 1] * m1 + R[2, 2] * m2
         if s[O_phase] < 1.0:
             k = int(s[O_init_mag_n])
             if k < 128:  # kept for a start-up field robust to an outlier sample (GyroCalEKF._level)
@@ -744,6 +869,33 @@ def _mag_step(s, p, flags):
     if disturbed and _sustained_disturbance(s, p, norm, dip, ref, home, few_bad, n_good):
         s[O_mag_clearing] = 1.0
         s[O_mag_clear_time] = 0.0
+    raw_earth = False
+    if s[O_mag_off_on] > 0.5:
+        raw = np.empty(3)
+        for i in range(3):
+            raw[i] = s[O_mag_raw_sum + i] / n
+        rnorm, rdip, _ = field_norm_dip(raw)
+        raw_earth = same_field(rnorm, rdip, ref, thn, thd) or same_field(rnorm, rdip, home, thn, thd)
+        if not raw_earth:
+            # the magnet is still there: its samples refine the fit (a refit that fails keeps the offset)
+            for i in range(27):
+                s[O_mag_fit + i] += s[O_mag_fit_iv + i]
+            _fit_offset(s, p, rn)
+    if s[O_mag_off_on] > 0.5 and disturbed:
+        if raw_earth or s[O_mag_reject_time] > 2.0 * p[P_mag_clear_time]:
+            # the magnet is gone (the raw field is the Earth's again), or the offset no longer explains the
+            # field: drop it; the field is used again after mag_clear_time as after any disturbance
+            for i in range(3):
+                s[O_mag_off + i] = 0.0
+            s[O_mag_off_on] = 0.0
+            s[O_mag_clearing] = 1.0
+            s[O_mag_clear_time] = 0.0
+            _fit_reset(s)
+    elif disturbed and p[P_mag_offset] > 0.0 and s[O_mag_clearing] > 0.5:
+        for i in range(27):
+            s[O_mag_fit + i] += s[O_mag_fit_iv + i]
+        if _fit_offset(s, p, rn):
+            s[O_n_mag_offsets] += 1.0
     elif not disturbed and s[O_mag_clearing] > 0.5:
         # after a disturbed field the field must pass for mag_clear_time before it is used again: a magnet that
         # moves with the sensor passes the norm and dip test in some orientations, with a wrong heading
@@ -759,8 +911,9 @@ def _mag_step(s, p, flags):
                 mw[i] = s[O_mag_good + i] / n_good
             norm, dip, _ = field_norm_dip(mw)
             n = n_good
-        # a field with the reference's norm and dip whose heading fails the chi-square test is disturbed too
-        disturbed = _mag_update(s, p, mw, n, False)
+        # a field with the reference's norm and dip whose heading fails the chi-square test is disturbed too;
+        # one corrected by a magnet's fitted offset corrects the heading only, with the noise of a forced field
+        disturbed = _mag_update(s, p, mw, n, s[O_mag_off_on] > 0.5)
         if disturbed:  # the heading's own evidence, beyond the filter's heading sigma
             s[O_mag_clearing] = 1.0
             s[O_mag_clear_time] = 0.0
@@ -769,6 +922,8 @@ def _mag_step(s, p, flags):
         s[O_mag_disagree_time] = 0.0
         s[O_mag_cand_time] = 0.0
         s[O_mag_disturbed] = 0.0
+        if s[O_mag_clearing] < 0.5 and s[O_mag_off_on] < 0.5:
+            _fit_reset(s)
         # track the reference's norm and dip slowly (heading kept): indoor fields drift a little
         a = min(1.0, T / p[P_mag_ref_tau])
         rn2 = rn + a * (norm - rn)
@@ -971,8 +1126,11 @@ def _open_interval(s):
     for i in range(3):
         s[O_dv + i] = 0.0
         s[O_mag_sum + i] = 0.0
+        s[O_mag_raw_sum + i] = 0.0
         s[O_mag_good + i] = 0.0
         s[O_gyro_sum + i] = 0.0
+    for i in range(27):
+        s[O_mag_fit_iv + i] = 0.0
     for i in range(9):
         s[O_acc_C + i] = 0.0
     for i in range(27):

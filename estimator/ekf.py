@@ -39,7 +39,7 @@ from .config import DECLINATION_GIVEN_STD_DEG, EKFOptions, NoiseConfig, config_f
 STATE_VERSION = 8
 #: the kernel's counters: CAL.json's diagnostics under these names, ``n_updates`` without the ``n_``
 _COUNTERS = ("n_samples", "n_intervals", "n_acc", "n_acc_downweighted", "n_mag", "n_mag_rejected", "n_mag_forced",
-             "n_rest", "n_mag_new_ref", "n_vel", "n_vel_downweighted", "n_vel_unreferenced")
+             "n_rest", "n_mag_new_ref", "n_mag_offsets", "n_vel", "n_vel_downweighted", "n_vel_unreferenced")
 #: fields of the kernel state that describe the last interval's outcome (outputs, not needed to resume)
 _OUTCOME = {"last_acc_y", "last_acc_nis", "last_mag_y", "last_mag_nis", "last_vel_nis", "last_flags", "last_S"}
 
@@ -163,7 +163,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
             init_time=o.init_time, init_tilt_std=o.init_tilt_std, init_heading_std=o.init_heading_std,
             max_open_time=o.max_open_time, mag_learns_matrix=float(o.mag_learns_matrix),
             mag_heading_th=math.radians(o.mag_heading_th), mag_heading_reject_time=o.mag_heading_reject_time,
-            mag_bad_share=o.mag_bad_share, mag_clear_time=o.mag_clear_time, motion_tau=n.motion_tau, acc_offset_rw=n.acc_offset_rw,
+            mag_bad_share=o.mag_bad_share, mag_clear_time=o.mag_clear_time, mag_offset=float(o.mag_offset), motion_tau=n.motion_tau, acc_offset_rw=n.acc_offset_rw,
             gap_ang_acc=n.gap_ang_acc, nominal_dt=1.0 / self.rate, vel_aid_std=n.vel_aid_std,
             declination=math.radians(o.declination or 0.0), aid_heading_hold=math.radians(o.aid_heading_hold),
             align_heading_std=math.radians(o.align_heading_std),
