@@ -401,8 +401,10 @@ def _fit_offset(s, p, radius):
     with the radius known, from the first.  Accepted (h in ``mag_off``, returns True) when at least
     ``mag_clear_time`` of samples lie on that sphere to a third of the norm threshold (RMS), h's 1-sigma (from
     the residuals, in its worst direction: the sensor must have turned enough) is below a fifth of it, and h is
-    larger than half of it, and the corrected field is one field in the world frame (its RMS scatter a third of
-    the threshold); a disturbance fixed in the world or one that moves, or too little rotation, fits none of these."""
+    larger than half of it, and the corrected field is one field in the world frame (its RMS scatter within the
+    threshold, and half the raw field's: the sensor turned enough to tell a field fixed to it from one
+    fixed in the world); a disturbance fixed in the world or one that moves, or too little rotation, fits none
+    of these."""
     f = s[O_mag_fit:O_mag_fit + 27]
     n = f[0]
     if n * p[P_nominal_dt] < p[P_mag_clear_time] or n < 20.0:
@@ -459,7 +461,10 @@ def _fit_offset(s, p, radius):
     for i in range(3):
         wm[i] = (f[15 + i] - (f[18 + 3 * i] * h[0] + f[19 + 3 * i] * h[1] + f[20 + 3 * i] * h[2])) / n
     scatter = (Sq - 2.0 * (Sm @ h) + n * hh) / n - wm @ wm
-    if not scatter <= (thn * radius) ** 2:
+    # and the raw field's world-frame scatter (a field fixed in the world has little) must be twice as large
+    # (RMS): the sensor turned enough that a field fixed to it and one fixed in the world differ
+    raw_scatter = Sq / n - (f[15] * f[15] + f[16] * f[16] + f[17] * f[17]) / (n * n)
+    if not (scatter <= (thn * radius) ** 2 and 4.0 * scatter <= raw_scatter):
         return False
     for i in range(3):
         s[O_mag_off + i] = h[i]

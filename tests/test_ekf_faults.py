@@ -21,7 +21,7 @@ import os
 import numpy as np
 import pytest
 
-from estimator import GyroCalEKF
+from estimator import GyroCalEKF, core
 from initcal import GyroCalibration, ImuLog
 from initcal import quaternion as qt
 from sim.consistency import MAG_REF, attitude_errors, step_through
@@ -421,3 +421,37 @@ def test_a_magnet_moving_with_the_sensor_is_not_used_when_it_passes_in_some_orie
         out[wait] = (_frac(res, "mag_used", sel), float(err[sel].max()))
     assert out[2.0][0] < 0.05 and out[2.0][1] < 1.5, out
     assert out[0.0][0] > 0.15 and out[0.0][1] > 2.5, out
+
+
+@pytest.mark.parametrize("offset", [(30.0, -20.0, 15.0)])
+def test_a_magnet_riding_with_the_sensor_is_fitted_and_the_corrected_field_used(flight, offset):
+    """A body-fixed field from A to 60 s (the magnet scenario's, 40 uT): the EKF fits it (a sphere of the
+    reference's norm through the body-frame samples, ``EKFOptions.mag_offset``), finds it to 0.5 uT, and uses
+    the corrected field for the heading in most of the window (measured 62 %; without the fit none), with the
+    attitude error below 1.2 deg (measured 0.86); the fit is dropped when the magnet goes (the offset is zero at
+    the end).  This flight turns too little for a 7 uT magnet (the moving-magnet test's, or one along body z,
+    which it mostly turns about) to be told from a field fixed in the world: those are not fitted."""
+    log = copy.deepcopy(flight)
+    sel = (log.t >= A) & (log.t < 60.0)
+    log.mag[sel] += np.array(offset)
+    truth = log.meta["true_calibration"]
+    ekf = GyroCalEKF(GyroCalibration(truth.matrix, truth.bias, np.diag([PRIOR] * 12)), rate=RATE, mag_ref=MAG_REF)
+    fitted = []
+    for k in range(len(log)):
+        ekf.step(log.gyro[k], log.acc[k], log.mag[k])
+        if log.t[k] == pytest.approx(59.0, abs=1e-6):
+            fitted = ekf._s[core.O_mag_off:core.O_mag_off + 3].copy()
+    np.testing.assert_allclose(fitted, offset, atol=0.5)
+    assert ekf.n_updates["mag_offsets"] >= 1
+    np.testing.assert_array_equal(ekf._s[core.O_mag_off:core.O_mag_off + 3], 0.0)
+    other = GyroCalEKF(GyroCalibration(truth.matrix, truth.bias, np.diag([PRIOR] * 12)), rate=RATE, mag_ref=MAG_REF)
+    out = other.run(log)
+    err = attitude_errors(out["quat"], log.truth["quat"])[0]
+    assert _frac(out, "mag_used", sel) > 0.5 and err[sel].max() < 1.2, (_frac(out, "mag_used", sel), err[sel].max())
+
+
+def test_a_field_fixed_in_the_world_is_not_fitted_as_a_magnet_on_the_sensor(runs):
+    """The steel structure (a field fixed in the world, 10 s) and the magnet next to the sensor for only 10 s:
+    no offset is taken for the steel (the corrected field would turn with the sensor); the flags of
+    test_the_filter_sees_the_faults show the field rejected throughout."""
+    assert runs["steel"][4].n_updates["mag_offsets"] == 0
