@@ -180,13 +180,16 @@ class EKFOptions:
     mag_clear_time: s; after a disturbed interval the field is used again only once it has passed for this long
         without a break: a magnet that moves with the sensor adds a body-fixed field whose sum with the Earth's
         passes the norm and dip test in some orientations (with a wrong heading), for a fraction of a turn of a
-        hand's rotation at 1-3 rad/s; 2 s is several such turns.  Chosen from that, not fitted: on BROAD's
-        tuning trials it changes the EKF's mean by +0.01 deg (no tuning trial has such a magnet: 32's 1 cm one
-        is never passed); bench/broad.py gives the held-out and new trials;
+        hand's rotation at 1-3 rad/s; 2 s is several such turns.  The length chosen from that, not fitted; what
+        starts the wait (estimator.core._sustained_disturbance and the heading gate) was chosen comparing variants
+        on BROAD's magnet trials 30, 31, 33-36 (README, "The magnet that moves with the sensor"); on the tuning
+        trials it changes the EKF's mean by +0.01 deg (no tuning trial has such a magnet: 32's 1 cm one is never
+        passed);
     mag_offset: fit the body-fixed field of a magnet riding with the sensor while a disturbance lasts (a sphere
-        of the reference's norm through the body-frame samples, :func:`estimator.core._fit_offset`'s tests) and,
-        once it explains the field, use the corrected field for the heading (noise of a forced field, D and b
-        held) until the raw field is the Earth's again;
+        of the reference's norm through the body-frame samples, :func:`estimator.core._fit_offset`'s tests, whose
+        thresholds are fractions of ``mag_norm_th`` chosen on BROAD's magnet trials and simulated magnets and
+        steel) and, once it explains the field, use the corrected field for the heading (noise of a forced field,
+        D and b held) until the raw field is the Earth's again (CAL2.json's ``n_mag_offsets`` counts the fits);
     mag_heading_reject_time: s; a field that keeps the first field's norm and dip (every sample) but whose
         heading the filter has rejected without a break for this long means the filter's heading drifted while
         the field was disturbed: its heading variance is re-opened by the disagreement and the field used as an

@@ -91,7 +91,10 @@ Per update interval of length ``T`` (:func:`close_interval`):
   has been steady (norm and dip) for ``mag_new_time`` s of rotation faster than ``mag_new_min_gyr``; the first
   reference, or a return to it, is recognised at once, but used only once it has passed for ``mag_clear_time`` s
   without a break (a magnet that moves with the sensor adds a body-fixed field whose sum with the Earth's passes
-  the norm and dip test in some orientations, with a wrong heading).
+  the norm and dip test in some orientations, with a wrong heading).  While a disturbance lasts, such a field
+  ``h`` is fitted (:func:`_fit_offset`: a sphere of the reference's norm through the body-frame samples, its
+  corrected field ``R (m - h)`` one field in the world frame); once accepted, ``m - h`` is the magnetometer's
+  reading (used with the noise of a forced field, D and b held) until the raw field is the Earth's again.
 
 After each update (``dx = K y``): ``q <- exp(dx_eps) ⊗ q``, ``v, v_c, D, b += dx``, ``P <- G P G^T`` with
 ``G = I + 0.5 [dx_eps]x`` on the attitude block.  Joseph form throughout.
