@@ -281,7 +281,8 @@ def run(args):
         print(f"filtered {len(log)} samples ({log.duration:.1f} s at {log.mean_rate:.1f} Hz); accelerometer updates "
               f"{counts['acc']} ({counts['acc_downweighted']} down-weighted), rests {counts['rest']}"
               + (f"; magnetometer ({ekf.options.mag_mode}) {counts['mag']} used, {counts['mag_rejected']} "
-                 f"disturbed" if mag is not None else "")
+                 f"disturbed" + (f" ({counts['mag_offsets']} fit(s) of a magnet riding with the sensor)"
+                                 if counts["mag_offsets"] else "") if mag is not None else "")
               + (f"; velocity aid {counts['vel']} used ({counts['vel_downweighted']} down-weighted)"
                  + (f", declination {cal.diagnostics['declination_deg']:.1f} +- "
                     f"{cal.diagnostics['declination_std_deg']:.1f} deg" if "declination_deg" in cal.diagnostics else "")
