@@ -27,8 +27,9 @@ table is a real error against magnetic north.
 Split: settings may be chosen on the TUNING trials 02, 07, 16, 25, 32 (the five used by every session so far)
 and are reported on the HELD-OUT trials 05, 10, 15, 27, 30, 34; means are printed for each group and for all.
 ``--data DIR`` (repeatable) adds the trials of another folder, e.g. the rest of BROAD's 39 from
-github.com/dlaidig/broad ``data_hdf5/``: a trial in neither list is marked N (NEW: in no folder any session
-has had; no setting was chosen or checked on it) and gets its own mean.
+github.com/dlaidig/broad ``data_hdf5/``: a trial in neither list is marked N (NEW: not in ../shared/data/broad)
+and gets its own mean.  The magnetometer's wait and magnet fit were chosen comparing variants on the N magnet
+trials (31, 33, 35, 36) as well: the README gives their first, clean look.
 Targets (issue #11): the mean total RMSE below VQF 9D's, no trial more than 2 deg worse than VQF 9D, none above
 10 deg; the smoother's mean no worse than offline VQF's.  BROAD's gyro is factory-calibrated, so the refined D
 should stay within about 2 % of I: the second table gives its diagonal and ``max |D - I|`` from CAL2.json.

@@ -84,8 +84,8 @@ Per update interval of length ``T`` (:func:`close_interval`):
   (``EKFOptions.declination``) turns the world frame by it at once.  A new reference field accepted later
   inherits the attitude's heading error (``dpsi = eps_z``).
   A field is *disturbed* when its norm or dip leaves the reference's by ``mag_norm_th`` (relative) or
-  ``mag_dip_th`` (the interval's mean, or more than ``mag_bad_share`` of its samples each; an interval with
-  fewer such samples is judged and used by the mean of the others, so a lone spike does not enter it); it is then not
+  ``mag_dip_th`` (the interval's mean, or more than ``mag_bad_share`` of its samples each; an interval that
+  passes is used with the mean of its passing samples, so a lone spike does not enter it); it is then not
   used, for at most ``mag_max_rejection_time`` s of rejection, after which it is used with its noise multiplied
   by ``mag_rejection_factor`` and without changing D or b.  A new field is accepted as the reference after it
   has been steady (norm and dip) for ``mag_new_time`` s of rotation faster than ``mag_new_min_gyr``; the first
@@ -368,9 +368,10 @@ def predict(s, p, u0, u1, u2, dt):
 
 
 @njit(cache=_CACHE)
-def _fit_add(s, m0, m1, m2, R):
-    """Add one body-frame field sample to the open interval's sums of the sphere fit of a magnet riding with
-    the sensor (merged into the fit's when the interval is found disturbed)."""
+def _fit_add(s, m0, m1, m2, w0, w1, w2, R):
+    """Add one body-frame field sample ``m`` (its world-frame ``w = R m``, R body->NED) to the open interval's
+    sums of the sphere fit of a magnet riding with the sensor (merged into the fit's when the interval is found
+    disturbed)."""
     f = s[O_mag_fit_iv:O_mag_fit_iv + 27]
     q = m0 * m0 + m1 * m1 + m2 * m2
     f[0] += 1.0
@@ -388,10 +389,26 @@ def _fit_add(s, m0, m1, m2, R):
     f[12] += q * m1
     f[13] += q * m2
     f[14] += q * q
+    f[15] += w0
+    f[16] += w1
+    f[17] += w2
     for i in range(3):
-        f[15 + i] += R[i, 0] * m0 + R[i, 1] * m1 + R[i, 2] * m2
         for j in range(3):
             f[18 + 3 * i + j] += R[i, j]
+
+
+@njit(cache=_CACHE)
+def _sphere_normal(h, n, Sm, M):
+    """``sum J_i J_i^T`` of the known-radius sphere fit, ``J_i = 2 (h - m_i)``, from the moments ``n``,
+    ``Sm = sum m_i``, ``M = sum m_i m_i^T``."""
+    return 4.0 * (n * np.outer(h, h) - np.outer(h, Sm) - np.outer(Sm, h) + M)
+
+
+@njit(cache=_CACHE)
+def _fit_merge(s):
+    """Add the closing interval's sphere-fit sums to those of the disturbance."""
+    for i in range(27):
+        s[O_mag_fit + i] += s[O_mag_fit_iv + i]
 
 
 @njit(cache=_CACHE)
@@ -430,15 +447,12 @@ def _fit_offset(s, p, radius):
     if not (r2 > 0.0 and abs(math.sqrt(r2) - radius) <= 0.5 * thn * radius):
         return False
     rr = radius * radius
-    sse = 0.0
-    JJ = np.zeros((3, 3))
     for _ in range(5):
         hh = h @ h
         # sum e_i = Sq - n rr - 2 Sm.h + n hh;  J_i = 2 (h - m_i)
         Se = Sq - n * rr - 2.0 * (Sm @ h) + n * hh
-        Mh = M @ h
-        Je = 2.0 * (h * Se - (Sqm - rr * Sm - 2.0 * Mh + hh * Sm))
-        JJ = 4.0 * (n * np.outer(h, h) - np.outer(h, Sm) - np.outer(Sm, h) + M)
+        Je = 2.0 * (h * Se - (Sqm - rr * Sm - 2.0 * (M @ h) + hh * Sm))
+        JJ = _sphere_normal(h, n, Sm, M)
         if not np.isfinite(JJ).all() or abs(np.linalg.det(JJ)) < 1e-300:
             return False
         h = h - np.linalg.solve(JJ, Je)
@@ -450,7 +464,7 @@ def _fit_offset(s, p, radius):
     sse = Sqq - 4.0 * (Sqm @ h) + 2.0 * k * Sq + 4.0 * (h @ (M @ h)) - 4.0 * k * (Sm @ h) + n * k * k
     var_e = max(sse, 0.0) / max(n - 3.0, 1.0)
     rms = math.sqrt(var_e) / (2.0 * radius)  # |m - h|^2 - r^2 ~ 2 r (|m - h| - r)
-    JJ = 4.0 * (n * np.outer(h, h) - np.outer(h, Sm) - np.outer(Sm, h) + M)
+    JJ = _sphere_normal(h, n, Sm, M)
     if abs(np.linalg.det(JJ)) < 1e-300:
         return False
     worst = np.linalg.eigvalsh(np.linalg.inv(JJ) * var_e)[2]
@@ -543,21 +557,22 @@ def accumulate(s, p, acc, has_acc, mag, has_mag, dt):
         s[O_acc_since] = 0.0
     s[O_rest_seeded] = 1.0
     if has_mag:
-        m0, m1, m2 = mag[0], mag[1], mag[2]
+        mw0 = R[0, 0] * mag[0] + R[0, 1] * mag[1] + R[0, 2] * mag[2]
+        mw1 = R[1, 0] * mag[0] + R[1, 1] * mag[1] + R[1, 2] * mag[2]
+        mw2 = R[2, 0] * mag[0] + R[2, 1] * mag[1] + R[2, 2] * mag[2]
         if s[O_phase] >= 1.0 and p[P_mag_offset] > 0.0:
             if s[O_mag_off_on] > 0.5 or s[O_mag_clearing] > 0.5:
-                _fit_add(s, m0, m1, m2, R)
+                _fit_add(s, mag[0], mag[1], mag[2], mw0, mw1, mw2, R)
             if s[O_mag_off_on] > 0.5:
-                # the raw field's world-frame sum (the magnet's removal shows there) and the corrected sample
-                s[O_mag_raw_sum] += R[0, 0] * m0 + R[0, 1] * m1 + R[0, 2] * m2
-                s[O_mag_raw_sum + 1] += R[1, 0] * m0 + R[1, 1] * m1 + R[1, 2] * m2
-                s[O_mag_raw_sum + 2] += R[2, 0] * m0 + R[2, 1] * m1 + R[2, 2] * m2
-                m0 -= s[O_mag_off]
-                m1 -= s[O_mag_off + 1]
-                m2 -= s[O_mag_off + 2]
-        mw0 = R[0, 0] * m0 + R[0, 1] * m1 + R[0, 2] * m2
-        mw1 = R[1, 0] * m0 + R[1, 1] * m1 + R[1, 2] * m2
-        mw2 = R[2, 0] * m0 + R[2, 1] * m1 + R[2, 2] * m2
+                # the raw field's world-frame sum (the magnet's removal shows there); the sample corrected by
+                # the magnet's fitted field, R (m - h)
+                s[O_mag_raw_sum] += mw0
+                s[O_mag_raw_sum + 1] += mw1
+                s[O_mag_raw_sum + 2] += mw2
+                h = s[O_mag_off:O_mag_off + 3]
+                mw0 -= R[0, 0] * h[0] + R[0, 1] * h[1] + R[0, 2] * h[2]
+                mw1 -= R[1, 0] * h[0] + R[1, 1] * h[1] + R[1, 2] * h[2]
+                mw2 -= R[2, 0] * h[0] + R[2, 1] * h[1] + R[2, 2] * h[2]
         if s[O_phase] < 1.0:
             k = int(s[O_init_mag_n])
             if k < 128:  # kept for a start-up field robust to an outlier sample (GyroCalEKF._level)
@@ -831,7 +846,7 @@ def _mag_update(s, p, mw, n, forced, window=0.0):
 
 
 @njit(cache=_CACHE)
-def _sustained_disturbance(s, p, norm, dip, ref, home, few_bad, n_good):
+def _sustained_disturbance(s, p, norm, dip, ref, rn, home, few_bad, n_good):
     """True when a disturbed interval is the field's own evidence of a disturbance that may last (then the field
     must pass for ``mag_clear_time`` before it is used again): not a few lone spikes (the mean of the interval's
     other samples passes), and its norm off, or its dip off while the attitude is known better than the dip
@@ -845,7 +860,6 @@ def _sustained_disturbance(s, p, norm, dip, ref, home, few_bad, n_good):
         norm, dip, _ = field_norm_dip(g)
         if same_field(norm, dip, ref, thn, thd) or same_field(norm, dip, home, thn, thd):
             return False
-    rn, _, _ = field_norm_dip(ref)
     Pm = s[O_P:O_P + NX * NX].reshape((NX, NX))
     return abs(norm - rn) > thn * rn or math.sqrt(max(Pm[0, 0], Pm[1, 1], Pm[2, 2])) < thd
 
@@ -874,7 +888,7 @@ def _mag_step(s, p, flags):
             for i in range(3):  # the first (home) field is back: it is the reference again, heading and all
                 ref[i] = home[i]
             disturbed = False
-    if disturbed and _sustained_disturbance(s, p, norm, dip, ref, home, few_bad, n_good):
+    if disturbed and _sustained_disturbance(s, p, norm, dip, ref, rn, home, few_bad, n_good):
         s[O_mag_clearing] = 1.0
         s[O_mag_clear_time] = 0.0
     raw_earth = False
@@ -886,8 +900,7 @@ def _mag_step(s, p, flags):
         raw_earth = same_field(rnorm, rdip, ref, thn, thd) or same_field(rnorm, rdip, home, thn, thd)
         if not raw_earth:
             # the magnet is still there: its samples refine the fit (a refit that fails keeps the offset)
-            for i in range(27):
-                s[O_mag_fit + i] += s[O_mag_fit_iv + i]
+            _fit_merge(s)
             _fit_offset(s, p, rn)
     if s[O_mag_off_on] > 0.5 and disturbed:
         if raw_earth or s[O_mag_reject_time] > 2.0 * p[P_mag_clear_time]:
@@ -900,8 +913,7 @@ def _mag_step(s, p, flags):
             s[O_mag_clear_time] = 0.0
             _fit_reset(s)
     elif disturbed and p[P_mag_offset] > 0.0 and s[O_mag_clearing] > 0.5:
-        for i in range(27):
-            s[O_mag_fit + i] += s[O_mag_fit_iv + i]
+        _fit_merge(s)
         if _fit_offset(s, p, rn):
             s[O_n_mag_offsets] += 1.0
     elif not disturbed and s[O_mag_clearing] > 0.5:

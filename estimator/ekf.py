@@ -365,6 +365,12 @@ class GyroCalEKF(ExtendedKalmanFilter):
         return ref.copy() if np.any(ref) else None
 
     @property
+    def mag_offset(self):
+        """Body-frame field (magnetometer unit) of a magnet riding with the sensor that the filter has fitted and
+        now subtracts from the magnetometer (``EKFOptions.mag_offset``), or None when it subtracts none."""
+        return self._view("mag_off").copy() if self._s[core.O_mag_off_on] > 0.5 else None
+
+    @property
     def declination(self):
         """(deg, 1-sigma deg): the reference field's heading in the world frame once a velocity aid has made it
         true north (the magnetic declination, positive east), or None (no aid yet, or no field)."""

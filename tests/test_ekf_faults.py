@@ -21,7 +21,7 @@ import os
 import numpy as np
 import pytest
 
-from estimator import GyroCalEKF, core
+from estimator import GyroCalEKF
 from initcal import GyroCalibration, ImuLog
 from initcal import quaternion as qt
 from sim.consistency import MAG_REF, attitude_errors, step_through
@@ -436,14 +436,15 @@ def test_a_magnet_riding_with_the_sensor_is_fitted_and_the_corrected_field_used(
     log.mag[sel] += np.array(offset)
     truth = log.meta["true_calibration"]
     ekf = GyroCalEKF(GyroCalibration(truth.matrix, truth.bias, np.diag([PRIOR] * 12)), rate=RATE, mag_ref=MAG_REF)
-    fitted = []
+    fitted = None
     for k in range(len(log)):
         ekf.step(log.gyro[k], log.acc[k], log.mag[k])
         if log.t[k] == pytest.approx(59.0, abs=1e-6):
-            fitted = ekf._s[core.O_mag_off:core.O_mag_off + 3].copy()
+            fitted = ekf.mag_offset
+    assert fitted is not None
     np.testing.assert_allclose(fitted, offset, atol=0.5)
     assert ekf.n_updates["mag_offsets"] >= 1
-    np.testing.assert_array_equal(ekf._s[core.O_mag_off:core.O_mag_off + 3], 0.0)
+    assert ekf.mag_offset is None
     other = GyroCalEKF(GyroCalibration(truth.matrix, truth.bias, np.diag([PRIOR] * 12)), rate=RATE, mag_ref=MAG_REF)
     out = other.run(log)
     err = attitude_errors(out["quat"], log.truth["quat"])[0]
@@ -451,7 +452,7 @@ def test_a_magnet_riding_with_the_sensor_is_fitted_and_the_corrected_field_used(
 
 
 def test_a_field_fixed_in_the_world_is_not_fitted_as_a_magnet_on_the_sensor(runs):
-    """The steel structure (a field fixed in the world, 10 s) and the magnet next to the sensor for only 10 s:
-    no offset is taken for the steel (the corrected field would turn with the sensor); the flags of
-    test_the_filter_sees_the_faults show the field rejected throughout."""
+    """The steel structure (a field fixed in the world, 10 s): no offset is taken for it (the corrected field
+    would turn with the sensor); the flags of test_the_filter_sees_the_faults show the field rejected
+    throughout."""
     assert runs["steel"][4].n_updates["mag_offsets"] == 0
