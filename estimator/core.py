@@ -398,10 +398,52 @@ def _fit_add(s, m0, m1, m2, w0, w1, w2, R):
 
 
 @njit(cache=_CACHE)
-def _sphere_normal(h, n, Sm, M):
+def _dot3(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@njit(cache=_CACHE)
+def _sym3_solve(A, b, x):
+    """Solve the symmetric 3x3 ``A x = b`` by the adjugate into ``x``; returns det(A) (x is not set when it is 0
+    or not finite).  Written out: the few LAPACK calls it replaces cost the kernels' first compilation seconds."""
+    c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[1, 2]
+    c01 = A[0, 2] * A[1, 2] - A[0, 1] * A[2, 2]
+    c02 = A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]
+    c11 = A[0, 0] * A[2, 2] - A[0, 2] * A[0, 2]
+    c12 = A[0, 1] * A[0, 2] - A[0, 0] * A[1, 2]
+    c22 = A[0, 0] * A[1, 1] - A[0, 1] * A[0, 1]
+    det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
+    if not (abs(det) >= 1e-300 and math.isfinite(det)):
+        return 0.0
+    x[0] = (c00 * b[0] + c01 * b[1] + c02 * b[2]) / det
+    x[1] = (c01 * b[0] + c11 * b[1] + c12 * b[2]) / det
+    x[2] = (c02 * b[0] + c12 * b[1] + c22 * b[2]) / det
+    return det
+
+
+@njit(cache=_CACHE)
+def _sym3_min_eig(A):
+    """Smallest eigenvalue of the symmetric 3x3 ``A`` (closed form, trigonometric)."""
+    q = (A[0, 0] + A[1, 1] + A[2, 2]) / 3.0
+    p1 = A[0, 1] * A[0, 1] + A[0, 2] * A[0, 2] + A[1, 2] * A[1, 2]
+    p2 = (A[0, 0] - q) ** 2 + (A[1, 1] - q) ** 2 + (A[2, 2] - q) ** 2 + 2.0 * p1
+    if p2 <= 0.0:
+        return q
+    pp = math.sqrt(p2 / 6.0)
+    b00, b11, b22 = (A[0, 0] - q) / pp, (A[1, 1] - q) / pp, (A[2, 2] - q) / pp
+    b01, b02, b12 = A[0, 1] / pp, A[0, 2] / pp, A[1, 2] / pp
+    r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+    phi = math.acos(min(1.0, max(-1.0, r))) / 3.0
+    return q + 2.0 * pp * math.cos(phi + 2.0 * math.pi / 3.0)
+
+
+@njit(cache=_CACHE)
+def _sphere_normal(h, n, Sm, M, out):
     """``sum J_i J_i^T`` of the known-radius sphere fit, ``J_i = 2 (h - m_i)``, from the moments ``n``,
-    ``Sm = sum m_i``, ``M = sum m_i m_i^T``."""
-    return 4.0 * (n * np.outer(h, h) - np.outer(h, Sm) - np.outer(Sm, h) + M)
+    ``Sm = sum m_i``, ``M = sum m_i m_i^T``, into ``out``."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = 4.0 * (n * h[i] * h[j] - h[i] * Sm[j] - Sm[i] * h[j] + M[i, j])
 
 
 @njit(cache=_CACHE)
@@ -432,42 +474,50 @@ def _fit_offset(s, p, radius):
     Sm = np.array([f[1], f[2], f[3]])
     M = np.array([[f[4], f[5], f[6]], [f[5], f[7], f[8]], [f[6], f[8], f[9]]])
     Sq, Sqm, Sqq = f[10], np.array([f[11], f[12], f[13]]), f[14]
-    N = np.zeros((4, 4))
-    N[:3, :3] = 4.0 * M
+    # the algebraic fit's normal equations with c eliminated (c = (2 Sm.h - Sq) / n): 2 n C h = Sqm - Sm Sq / n,
+    # C the body-frame field's covariance
+    C = np.empty((3, 3))
     for i in range(3):
-        N[i, 3] = -2.0 * Sm[i]
-        N[3, i] = -2.0 * Sm[i]
-    N[3, 3] = n
-    if abs(np.linalg.det(N)) < 1e-300:
+        for j in range(3):
+            C[i, j] = 2.0 * (M[i, j] - Sm[i] * Sm[j] / n)
+    h = np.empty(3)
+    if _sym3_solve(C, Sqm - Sm * (Sq / n), h) == 0.0:
         return False
-    x = np.linalg.solve(N, np.array([2.0 * Sqm[0], 2.0 * Sqm[1], 2.0 * Sqm[2], -Sq]))
-    h = x[:3].copy()
-    r2 = h @ h - x[3]
+    r2 = _dot3(h, h) - (2.0 * _dot3(Sm, h) - Sq) / n
     thn = p[P_mag_norm_th]
     if not (r2 > 0.0 and abs(math.sqrt(r2) - radius) <= 0.5 * thn * radius):
         return False
     rr = radius * radius
+    JJ = np.empty((3, 3))
+    Mh = np.empty(3)
+    step = np.empty(3)
     for _ in range(5):
-        hh = h @ h
+        hh = _dot3(h, h)
+        for i in range(3):
+            Mh[i] = M[i, 0] * h[0] + M[i, 1] * h[1] + M[i, 2] * h[2]
         # sum e_i = Sq - n rr - 2 Sm.h + n hh;  J_i = 2 (h - m_i)
-        Se = Sq - n * rr - 2.0 * (Sm @ h) + n * hh
-        Je = 2.0 * (h * Se - (Sqm - rr * Sm - 2.0 * (M @ h) + hh * Sm))
-        JJ = _sphere_normal(h, n, Sm, M)
-        if not np.isfinite(JJ).all() or abs(np.linalg.det(JJ)) < 1e-300:
+        Se = Sq - n * rr - 2.0 * _dot3(Sm, h) + n * hh
+        Je = 2.0 * (h * Se - (Sqm - rr * Sm - 2.0 * Mh + hh * Sm))
+        _sphere_normal(h, n, Sm, M, JJ)
+        if _sym3_solve(JJ, Je, step) == 0.0:
             return False
-        h = h - np.linalg.solve(JJ, Je)
-    if not np.isfinite(h).all():
+        h -= step
+    if not (math.isfinite(h[0]) and math.isfinite(h[1]) and math.isfinite(h[2])):
         return False
-    hh = h @ h
+    hh = _dot3(h, h)
+    for i in range(3):
+        Mh[i] = M[i, 0] * h[0] + M[i, 1] * h[1] + M[i, 2] * h[2]
     # sum e_i^2 from the moments: e_i = q_i - 2 m_i.h + (hh - rr)
     k = hh - rr
-    sse = Sqq - 4.0 * (Sqm @ h) + 2.0 * k * Sq + 4.0 * (h @ (M @ h)) - 4.0 * k * (Sm @ h) + n * k * k
+    sse = Sqq - 4.0 * _dot3(Sqm, h) + 2.0 * k * Sq + 4.0 * _dot3(h, Mh) - 4.0 * k * _dot3(Sm, h) + n * k * k
     var_e = max(sse, 0.0) / max(n - 3.0, 1.0)
     rms = math.sqrt(var_e) / (2.0 * radius)  # |m - h|^2 - r^2 ~ 2 r (|m - h| - r)
-    JJ = _sphere_normal(h, n, Sm, M)
-    if abs(np.linalg.det(JJ)) < 1e-300:
+    # h's covariance var_e JJ^-1: its largest eigenvalue is var_e over JJ's smallest
+    _sphere_normal(h, n, Sm, M, JJ)
+    lam = _sym3_min_eig(JJ)
+    if not lam > 0.0:
         return False
-    worst = np.linalg.eigvalsh(np.linalg.inv(JJ) * var_e)[2]
+    worst = var_e / lam
     # written so that a NaN anywhere fails
     if not (rms <= thn * radius / 3.0 and worst <= (0.2 * thn * radius) ** 2 and hh >= (0.5 * thn * radius) ** 2):
         return False
@@ -477,7 +527,7 @@ def _fit_offset(s, p, radius):
     wm = np.empty(3)
     for i in range(3):
         wm[i] = (f[15 + i] - (f[18 + 3 * i] * h[0] + f[19 + 3 * i] * h[1] + f[20 + 3 * i] * h[2])) / n
-    scatter = (Sq - 2.0 * (Sm @ h) + n * hh) / n - wm @ wm
+    scatter = (Sq - 2.0 * _dot3(Sm, h) + n * hh) / n - _dot3(wm, wm)
     # and the raw field's world-frame scatter (a field fixed in the world has little) must be twice as large
     # (RMS): the sensor turned enough that a field fixed to it and one fixed in the world differ
     raw_scatter = Sq / n - (f[15] * f[15] + f[16] * f[16] + f[17] * f[17]) / (n * n)

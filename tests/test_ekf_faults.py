@@ -456,3 +456,21 @@ def test_a_field_fixed_in_the_world_is_not_fitted_as_a_magnet_on_the_sensor(runs
     would turn with the sensor); the flags of test_the_filter_sees_the_faults show the field rejected
     throughout."""
     assert runs["steel"][4].n_updates["mag_offsets"] == 0
+
+
+def test_the_magnet_fits_closed_form_linear_algebra_agrees_with_numpy():
+    """The fit's symmetric 3x3 solve and smallest eigenvalue (written out in the kernel instead of LAPACK calls,
+    which cost its first compilation seconds) agree with numpy's on random positive-definite matrices, and the
+    solve reports a singular matrix by a zero determinant."""
+    from estimator import core
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        G = rng.normal(size=(3, 3))
+        A = G @ G.T + rng.uniform(1e-3, 1.0) * np.eye(3)
+        b = rng.normal(size=3)
+        x = np.empty(3)
+        assert core._sym3_solve(A, b, x) != 0.0
+        np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
+        assert abs(core._sym3_min_eig(A) - np.linalg.eigvalsh(A)[0]) < 1e-9 * np.abs(A).max()
+    assert core._sym3_solve(np.ones((3, 3)), np.ones(3), np.empty(3)) == 0.0
