@@ -23,7 +23,8 @@ class NoiseConfig:
 
     gyro_noise: gyro white noise density, gyro output unit/sqrt(Hz) (rad/s/sqrt(Hz) for a rad/s gyro);
     matrix_rw: random-walk density of each entry of D, 1/sqrt(s) (0: D constant);
-    bias_rw: random-walk density of b, output unit/sqrt(s);
+    bias_rw: random-walk density of b, output unit/sqrt(s) (the presets' values are for a rad/s gyro: see
+        :meth:`for_gyro_scale`);
     acc_noise: accelerometer white noise, std per sample, m/s^2;
     acc_bias: accelerometer error that the bias state does not hold (scale error, misalignment, vibration
         rectification), m/s^2 (a per-interval error of the velocity increment; it keeps a rest from claiming a
@@ -84,6 +85,12 @@ class NoiseConfig:
     chi2_gate: probability of the innovation chi-square gate beyond which an update is down-weighted
         (its innovation covariance scaled up to the gate), not dropped;
     rest_rate_std: residual motion allowed at a detected rest, rad/s (the zero-rate update's noise floor);
+    rest_quant_std: the error a rest's mean reading makes in the bias that no averaging removes, gyro output unit
+        (0: none): a converter quieter than its step reads one rounded value throughout a rest, off the true rate
+        by up to half a step (uniformly: step/sqrt(12)), and the same at every rest; noise enough to dither
+        removes it (by exp(-2 pi^2 sigma^2/step^2), Sheppard).  :func:`noise_from_rest` measures it; the rest
+        updates count it as common to all of them (the EKF: the k-th update's noise has k times its variance;
+        the smoother: each of the N rest terms N times);
     zupt_std: velocity at a detected rest, m/s (the smoother's zero-velocity term; the EKF's only with
         ``EKFOptions.rest_zero_velocity``); 0: none (a vehicle cruising steadily looks like a rest to an IMU:
         its velocity is not zero);
@@ -116,6 +123,7 @@ class NoiseConfig:
     mag_field_noise: float | None = None
     chi2_gate: float = 0.999
     rest_rate_std: float = 0.003
+    rest_quant_std: float = 0.0
     zupt_std: float = 0.02
     gravity: float = 9.80665
     mag_gate_rel: float = 0.15
@@ -150,6 +158,18 @@ class NoiseConfig:
     def bench(cls, **changes):
         """A calibration session on a table or a turntable: slow, deliberate motion between rests."""
         return replace(cls(vel_std=0.2, vel_tau=0.3), **changes)
+
+    def for_gyro_scale(self, scale):
+        """This configuration for a gyro whose output is ``scale`` output units per rad/s (D's scale: 1 for
+        rad/s, 57.3 for deg/s, the datasheet's counts per rad/s for a converter's counts): the two knobs given
+        in the output unit, ``gyro_noise`` and ``bias_rw``, times ``scale``.  The presets' values are for a
+        rad/s gyro; a log's own rest (:func:`noise_from_rest`) measures ``gyro_noise`` in its unit anyway, but
+        the bias random walk cannot be measured on it, and unscaled it would hold a counts gyro's bias ~200x
+        stiffer than a rad/s one's."""
+        scale = float(scale)
+        if not (scale > 0 and math.isfinite(scale)):
+            raise ValueError(f"the gyro's scale must be a positive number of output units per rad/s, got {scale}")
+        return replace(self, gyro_noise=self.gyro_noise * scale, bias_rw=self.bias_rw * scale)
 
     def to_dict(self):
         return asdict(self)
@@ -317,15 +337,50 @@ def factory_prior(matrix, scale_std=FACTORY_SCALE_STD, cross_std=FACTORY_CROSS_S
     return np.diag(std**2)
 
 
+def resolution(x):
+    """The step of the lattice each column of ``x`` (N, k) is quantised to, in its unit: the smallest positive
+    difference between two of its values (1 for a converter's counts, the LSB for a scaled fixed-point output, a
+    negligible figure for floating-point data).  NaN are ignored; a constant column gives 0."""
+    x = np.asarray(x, dtype=float)
+    x = x[:: max(1, len(x) // 200_000)]  # a subsample's smallest step is the lattice's on any real log
+    out = np.zeros(x.shape[1])
+    for k in range(x.shape[1]):
+        v = np.unique(x[np.isfinite(x[:, k]), k])
+        # steps far below the values' magnitude are a scaled lattice's floating-point rounding, not its step
+        steps = np.diff(v)
+        steps = steps[steps > 1e-9 * max(float(np.abs(v).max()), 1e-300)] if len(v) else steps
+        out[k] = steps.min() if len(steps) else 0.0
+    return out
+
+
+def _rest_std(x, sl):
+    """Mean over the axes of the per-sample noise at the rest ``x[sl]``, never below the quantisation noise
+    ``step / sqrt(12)`` of the whole column (a converter whose noise is below one step reads a constant at rest,
+    yet errs by up to half a step, uniformly, as soon as the input moves)."""
+    std = np.std(x[sl], axis=0)
+    return float(np.mean(np.maximum(std, resolution(x) / math.sqrt(12.0))))
+
+
+def _rest_quantisation(g, sl):
+    """Mean over the axes of the bias error a rest's rounded readings leave after averaging (see
+    ``NoiseConfig.rest_quant_std``): step/sqrt(12) damped by the dither of the rest's own noise."""
+    step = resolution(g)
+    std = np.std(g[sl], axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        damp = np.where(step > 0, np.exp(-2.0 * math.pi**2 * std**2 / np.where(step > 0, step, 1.0) ** 2), 0.0)
+    return float(np.mean(step / math.sqrt(12.0) * damp))
+
+
 def noise_from_rest(log, seconds=20.0, base: NoiseConfig | None = None):
     """Gyro, accelerometer and magnetometer white noise measured on a rest at the start of ``log``.
 
     The rest is the longest prefix (at most ``seconds``) over which the gyro stays within 5 sigma of its mean
     (sigma from the first 0.5 s, robustly); shorter than 2 s: ``base`` is returned unchanged.  Returns
     ``(noise, info)``: ``noise`` is ``base`` with ``gyro_noise`` (output unit/sqrt(Hz)), ``acc_noise`` (m/s^2
-    per sample) and ``mag_noise`` (magnetometer unit per sample) replaced by the measured values (never below
-    the quantisation floor of the data), ``info`` says what was measured (``rest_s``, the rest's mean gyro
-    ``gyro_mean`` in output units: the bias at rest).
+    per sample), ``mag_noise`` (magnetometer unit per sample) and ``rest_quant_std`` (gyro output unit)
+    replaced by the measured values (never below
+    the quantisation noise of the data, :func:`resolution` / sqrt(12)), ``info`` says what was measured (``rest_s``, the rest's mean gyro
+    ``gyro_mean`` in output units: the bias at rest, ``gyro_resolution``: its step per axis, output units).
     """
     base = base or NoiseConfig()
     t = np.asarray(log.t, dtype=float)
@@ -346,14 +401,15 @@ def noise_from_rest(log, seconds=20.0, base: NoiseConfig | None = None):
     if end < 2 * rate:
         return base, {"rest_s": float(end / rate)}
     sl = slice(0, end)
-    changes = {"gyro_noise": float(np.mean(np.std(g[sl], axis=0))) / math.sqrt(rate)}
-    acc = np.asarray(log.acc, dtype=float)[sl]
-    if np.all(np.isfinite(acc)):
-        changes["acc_noise"] = max(float(np.mean(np.std(acc, axis=0))), 1e-4)
+    changes = {"gyro_noise": _rest_std(g, sl) / math.sqrt(rate), "rest_quant_std": _rest_quantisation(g, sl)}
+    acc = np.asarray(log.acc, dtype=float)
+    if np.all(np.isfinite(acc[sl])):
+        changes["acc_noise"] = max(_rest_std(acc, sl), 1e-4)
     if getattr(log, "mag", None) is not None:
-        m = np.asarray(log.mag, dtype=float)[sl]
+        m = np.asarray(log.mag, dtype=float)
         m = m[np.all(np.isfinite(m), axis=1)]
-        if len(m) > 10:
-            changes["mag_noise"] = max(float(np.mean(np.std(m, axis=0))), 1e-3 * float(np.median(np.linalg.norm(m, axis=1))))
-    info = {"rest_s": float((t[end - 1] - t[0])), "gyro_mean": np.mean(g[sl], axis=0).tolist(), **changes}
+        if len(m[sl]) > 10:
+            changes["mag_noise"] = max(_rest_std(m, sl), 1e-3 * float(np.median(np.linalg.norm(m[sl], axis=1))))
+    info = {"rest_s": float((t[end - 1] - t[0])), "gyro_mean": np.mean(g[sl], axis=0).tolist(),
+            "gyro_resolution": resolution(g).tolist(), **changes}
     return replace(base, **changes), info

@@ -140,6 +140,7 @@ _FIELDS = [
     ("mag_sum", 3), ("mag_n", 1), ("mag_bad", 1), ("mag_good", 3), ("gyro_sum", 3), ("rate_sum", 1), ("rest_all", 1),
     # rest detector (low-passed rate rad/s and specific force m/s^2, time steady s)
     ("motion_scale", 1), ("acc_y_mean", 3), ("rest_lp_w", 3), ("rest_lp_a", 3), ("rest_time", 1), ("rest_seeded", 1),
+    ("rest_prev", 1),
     # magnetic reference (NED vectors, magnetometer unit) and disturbance bookkeeping (s)
     ("mag_ref", 3), ("mag_home", 3), ("mag_cand", 3), ("mag_cand_time", 1), ("mag_reject_time", 1), ("mag_disagree_time", 1),
     ("mag_disturbed", 1), ("mag_clearing", 1), ("mag_clear_time", 1),
@@ -172,7 +173,7 @@ PARAMS = ["gyro_noise", "matrix_rw", "bias_rw", "acc_noise", "acc_bias", "vel_st
           "rest_min_t", "rest_tau", "rest_rate_std", "zupt_std", "init_time", "init_tilt_std",
           "init_heading_std", "max_open_time", "mag_learns_matrix", "mag_heading_th", "mag_heading_reject_time", "mag_bad_share", "motion_tau",
           "acc_offset_rw", "gap_ang_acc", "nominal_dt", "vel_aid_std", "declination", "declination_std", "aid_heading_hold", "align_heading_std", "mag_clear_time", "mag_offset",
-          "acc_offset_hold"]
+          "acc_offset_hold", "rest_quant_std"]
 PI = {name: i for i, name in enumerate(PARAMS)}
 
 # flags of an update interval (``last_flags`` and the batch result's ``flags``): bit values
@@ -1078,6 +1079,14 @@ def close_interval(s, p):
     T = s[O_T]
     _flush_prediction(s, p)
     P = s[O_P:O_P + NX * NX].reshape((NX, NX))
+    # a converter quieter than its step reads one rounded value at rest, off by up to half a step, and rounds
+    # without bias in motion: the bias a rest shows is not the one motion needs, so b jumps (by rest_quant_std)
+    # as a rest begins or ends
+    at_rest = 1.0 if (s[O_rest_all] > 0.5 and s[O_n] > 0) else 0.0
+    if at_rest != s[O_rest_prev] and p[P_rest_quant_std] > 0.0:
+        for i in range(18, 21):
+            P[i, i] += p[P_rest_quant_std] ** 2
+    s[O_rest_prev] = at_rest
     # with a velocity aid, a heading still far from known turns the accelerometer's horizontal increments against
     # the aid's velocities by more than the error state's linearisation holds: until it is known, the
     # accelerometer and the aid correct attitude and velocity only (D, b and the accelerometer's bias held)

@@ -36,7 +36,7 @@ from initcal.model import GyroCalibration
 from . import core
 from .config import DECLINATION_GIVEN_STD_DEG, EKFOptions, NoiseConfig, config_from_dict, factory_prior
 
-STATE_VERSION = 9
+STATE_VERSION = 10
 #: the kernel's counters: CAL.json's diagnostics under these names, ``n_updates`` without the ``n_``
 _COUNTERS = ("n_samples", "n_intervals", "n_acc", "n_acc_downweighted", "n_mag", "n_mag_rejected", "n_mag_forced",
              "n_rest", "n_mag_new_ref", "n_mag_offsets", "n_vel", "n_vel_downweighted", "n_vel_unreferenced")
@@ -165,7 +165,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
             max_open_time=o.max_open_time, mag_learns_matrix=float(o.mag_learns_matrix),
             mag_heading_th=math.radians(o.mag_heading_th), mag_heading_reject_time=o.mag_heading_reject_time,
             mag_bad_share=o.mag_bad_share, mag_clear_time=o.mag_clear_time, mag_offset=float(o.mag_offset), motion_tau=n.motion_tau, acc_offset_rw=n.acc_offset_rw,
-            acc_offset_hold=n.acc_offset_hold,
+            acc_offset_hold=n.acc_offset_hold, rest_quant_std=n.rest_quant_std,
             gap_ang_acc=n.gap_ang_acc, nominal_dt=1.0 / self.rate, vel_aid_std=n.vel_aid_std,
             declination=math.radians(o.declination or 0.0), aid_heading_hold=math.radians(o.aid_heading_hold),
             align_heading_std=math.radians(o.align_heading_std),

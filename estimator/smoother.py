@@ -376,7 +376,12 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
     A = np.where((np.sum(A * pre.dq, axis=1) < 0)[:, None], -A, A)
     # a gap in the samples hides a rotation (the EKF's NoiseConfig.gap_ang_acc), in the output unit through D
     scale = float(np.mean(np.abs(np.diag(D))))
-    w_gyro = 1.0 / np.sqrt(cfg.gyro_noise**2 * dts + scale**2 * grid.gap_var)
+    # at rest a converter quieter than its step reads one rounded value, off the rate motion's unbiased rounding
+    # implies by a common offset (rest_quant_std, each of the N rest intervals counting it N times): rests must
+    # not pin b to it (the EKF lets b jump at a rest's ends instead)
+    n_rest = int(np.count_nonzero(rest))
+    rest_var = np.where(rest, n_rest * (cfg.rest_quant_std * dts) ** 2, 0.0)
+    w_gyro = 1.0 / np.sqrt(cfg.gyro_noise**2 * dts + scale**2 * grid.gap_var + rest_var)
     gyro = np.hstack([A, qt.conjugate(pre.dq), pre.jac.reshape(-1, 36), np.broadcast_to(lin.D, (K - 1, 9)),
                       w_gyro[:, None]])
     # motion: the accelerometer's velocity increment and the Ornstein-Uhlenbeck velocity prior (the EKF's)
@@ -390,8 +395,11 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
     motion = np.hstack([Rb[:-1].reshape(-1, 9), F, JF.reshape(-1, 36), GC[:, :, 9:].reshape(-1, 9),
                         (cfg.gravity * T)[:, None], w_acc[:, None], phi[:, None], w_motion[:, None]])
     # rest: no rotation (the residual motion rest_rate_std, rad/s, times the gyro's scale in its output unit, as
-    # the EKF's zero-rate update) and no velocity (zupt_std 0: no zero-velocity term, as the EKF)
-    w_rot = np.where(rest, 1.0 / (max(cfg.rest_rate_std, 1e-9) * scale * dts), 0.0)
+    # the EKF's zero-rate update) and no velocity (zupt_std 0: no zero-velocity term, as the EKF); a converter's
+    # rounding at rest (rest_quant_std) is common to all N rest terms, so each counts it N times: together they
+    # know b no better than it
+    sig_rest = np.sqrt((max(cfg.rest_rate_std, 1e-9) * scale) ** 2 + n_rest * cfg.rest_quant_std**2)
+    w_rot = np.where(rest, 1.0 / (sig_rest * dts), 0.0)
     w_zupt = np.where(rest & (cfg.zupt_std > 0), 1.0 / max(cfg.zupt_std, 1e-300), 0.0)
     # a velocity aid (GNSS) at the knot, with the rest's zero velocity by their weights (one residual)
     v_ref = np.zeros((K - 1, 3))

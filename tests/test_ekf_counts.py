@@ -4,6 +4,7 @@ the scale factors 4-8 % off the datasheet are found from a hand-held log without
 import json
 
 import numpy as np
+import pytest
 
 from gyrocal.cli import main
 from gyrocal.csvlog import write_csv
@@ -34,3 +35,63 @@ def test_the_scale_is_learnt_from_the_datasheet_start(tmp_path):
     assert np.all(np.abs(learnt - ERR) < 0.01), (learnt, ERR)  # closer than the datasheet on every axis
     assert np.all(np.abs(learnt - ERR) < 4 * sigma + 0.002), (learnt, ERR, sigma)
     assert np.all(np.abs(np.array(gyro["bias"]) - truth.bias) < 1.0)  # counts
+
+
+COARSE = 30.0  # counts per rad/s: a 10-bit converter on a +-1000 deg/s gyro, one count = 1.9 deg/s
+
+
+@pytest.fixture(scope="module")
+def coarse_log(tmp_path_factory):
+    """Slow hand-held motion (0.3 rad/s RMS per axis) read by a converter whose noise (0.03 count) is far below its
+    step: every rest reads one constant value, off the true offset by a fraction of a count."""
+    rng = np.random.default_rng(11)
+    D = np.diag(1 + ERR) * COARSE + rng.normal(0, 0.005 * COARSE, (3, 3)) * (1 - np.eye(3))
+    truth = GyroCalibration(D, np.array([512.37, 497.81, 505.24]), unit="counts")
+    log = simulate_flight(HandheldConfig(duration=180.0, rate_rms=0.3, initial_rest=20.0), truth=truth, rng=rng,
+                          with_mag=False, gyro_noise=0.003, bias_rw=0.0)
+    log.gyro = np.round(log.gyro)
+    log.units = {**log.units, "gyro": "counts"}
+    path = tmp_path_factory.mktemp("coarse") / "coarse.csv"
+    write_csv(log, path)
+    return path, truth
+
+
+@pytest.mark.parametrize("smoother", [False, True], ids=["EKF", "smoother"])
+def test_a_converter_coarser_than_its_noise_does_not_mislead_the_scale(coarse_log, tmp_path, smoother):
+    """The rest's rounded reading is not the offset motion sees (NoiseConfig.rest_quant_std): with the rest taken
+    for the offset, the EKF drove D 20-90 % off the truth on such logs (BROAD's slow trials turned into 30-count
+    logs) and the smoother did not converge.  Now both run, and the scale ends closer to the truth than the
+    datasheet on every axis, within 4 sigma."""
+    path, truth = coarse_log
+    out = tmp_path / "cal.json"
+    args = ["refine", str(path), "--out", str(out), "--gyro-unit", "counts", "--nominal-scale", str(COARSE), "--quiet"]
+    assert main(args + (["--smoother"] if smoother else [])) == 0
+    gyro = json.loads(out.read_text())["gyro"]
+    err = np.diag(np.array(gyro["matrix"]) - truth.matrix) / COARSE
+    sigma = np.sqrt(np.diag(np.array(gyro["covariance"])))[[0, 4, 8]] / COARSE
+    assert np.all(np.abs(err) < np.abs(ERR)), (err, ERR)
+    assert np.all(np.abs(err) < 4 * sigma), (err, sigma)
+
+
+def test_resolution_and_the_rest_quantisation_are_measured():
+    """:func:`estimator.config.resolution` finds a converter's step (1 count; 0.061 deg/s of a 16-bit part in
+    rad/s, through the floating-point rounding of the scaling) and :func:`noise_from_rest` the rest's rounding
+    error: step/sqrt(12) for a rest that reads one value, none for a rest whose noise dithers it (sigma 1 count)."""
+    from estimator import noise_from_rest
+    from estimator.config import resolution
+    from initcal import ImuLog
+
+    rng = np.random.default_rng(0)
+    lsb = np.radians(2000.0 / 32768)
+    x = np.round(rng.normal(0, 50, (5000, 3))) * lsb
+    assert np.allclose(resolution(x), lsb, rtol=1e-6)
+    assert np.array_equal(resolution(np.round(rng.normal(0, 50, (100, 2)))), [1.0, 1.0])
+    t = np.arange(3000) / 100.0
+    acc = np.tile([0.0, 0.0, -9.81], (3000, 1)) + rng.normal(0, 0.02, (3000, 3))
+    for noise, expect in [(0.02, 1 / np.sqrt(12)), (1.0, 0.0)]:
+        motion = np.where(t > 20.0, 30.0 * np.sin(t - 20.0), 0.0)[:, None]  # after 20 s of rest
+        gyro = np.round(512.3 + motion + rng.normal(0, noise, (3000, 3)))
+        cfg, info = noise_from_rest(ImuLog(t=t, gyro=gyro, acc=acc, units={"gyro": "counts"}))
+        assert info["gyro_resolution"] == [1.0, 1.0, 1.0]
+        assert abs(cfg.rest_quant_std - expect) < 0.01, (noise, cfg.rest_quant_std)
+        assert cfg.gyro_noise * 10.0 >= 1 / np.sqrt(12) - 1e-9  # never below the step's own noise

@@ -168,7 +168,10 @@ def run(args):
         print(f"gyrocal: warning: {args.log}: --profile {profile} with a velocity aid: its velocity prior (a motion "
               f"that returns to rest within a fraction of a second) contradicts the measured velocities; the "
               f"vehicle profile is the one for an aided log", file=__import__("sys").stderr)
-    noise, rest = noise_from_rest(log, base=PROFILES[profile]())
+    # the presets are for a rad/s gyro: their output-unit knobs follow the gyro's scale (counts, deg/s)
+    out_scale = (args.nominal_scale if init is None and args.nominal_scale
+                 else float(np.mean(np.abs(np.diag(init.matrix)))) if init is not None else 1.0)
+    noise, rest = noise_from_rest(log, base=PROFILES[profile]().for_gyro_scale(out_scale))
     changes = {k: getattr(args, k) for k in ("gyro_noise", "bias_rw", "matrix_rw", "acc_noise", "mag_noise",
                                              "vel_std", "vel_tau") if getattr(args, k) is not None}
     noise = dataclasses.replace(noise, **changes)
@@ -184,7 +187,10 @@ def run(args):
                else factory_prior(D0))
         if "gyro_mean" in rest:  # the bias is known from the rest to its mean's noise, not the factory tolerance
             n_rest = max(rest["rest_s"] * log.rate, 1.0)
-            sig_b = max(noise.gyro_noise * np.sqrt(log.rate / n_rest), noise.rest_rate_std * scale)
+            # a converter quieter than its step reads a constant at rest: the mean is then off by up to half a
+            # step however long the rest, hence the step's uniform sigma as a floor
+            sig_b = max(noise.gyro_noise * np.sqrt(log.rate / n_rest), noise.rest_rate_std * scale,
+                        max(rest["gyro_resolution"]) / np.sqrt(12.0))
             cov[9:, 9:] = np.diag([sig_b**2] * 3)
         elif unit == "counts":
             # a raw converter's offset (often half its range) is no factory tolerance: without a rest the start
