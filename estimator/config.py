@@ -91,6 +91,9 @@ class NoiseConfig:
         removes it (by exp(-2 pi^2 sigma^2/step^2), Sheppard).  :func:`noise_from_rest` measures it; the rest
         updates count it as common to all of them (the EKF: the k-th update's noise has k times its variance;
         the smoother: each of the N rest terms N times);
+    sat_excess: 1-sigma of the rate beyond a clipped gyro axis's rail (``EKFOptions.gyro_rails``), as a share
+        of the rail's distance from the bias, unitless: a hand that turns the sensor past its range does so for a
+        few tens of ms, rarely at more than 1.5 times the range;
     zupt_std: velocity at a detected rest, m/s (the smoother's zero-velocity term; the EKF's only with
         ``EKFOptions.rest_zero_velocity``); 0: none (a vehicle cruising steadily looks like a rest to an IMU:
         its velocity is not zero);
@@ -124,6 +127,7 @@ class NoiseConfig:
     chi2_gate: float = 0.999
     rest_rate_std: float = 0.003
     rest_quant_std: float = 0.0
+    sat_excess: float = 0.5
     zupt_std: float = 0.02
     gravity: float = 9.80665
     mag_gate_rel: float = 0.15
@@ -251,7 +255,11 @@ class EKFOptions:
         changes against the accelerometer's) once their sum makes it known to this, and the aid is used from then
         on (3: about 3 m/s of horizontal velocity change in quadrature for a 0.1 m/s aid);
     max_open_time: s; a hand-driven ``predict`` loop that has not closed an interval (``update``) for this
-        long raises an error rather than silently stopping the corrections.
+        long raises an error rather than silently stopping the corrections;
+    gyro_rails: ``((lo_x, hi_x), (lo_y, hi_y), (lo_z, hi_z))`` in the gyro's output unit, or None (no rail): a
+        raw sample at or beyond an axis's rail is clipped, its rate beyond unknown (``NoiseConfig.sat_excess``)
+        and its interval does not change D, b or the accelerometer's bias.  ``gyrocal refine`` finds the rails
+        in the log (:func:`gyrocal.checks.saturation_rails`); a datasheet's full-scale range gives them too.
     """
 
     update_rate: float = 10.0
@@ -284,9 +292,12 @@ class EKFOptions:
     declination: float | None = None
     aid_heading_hold: float = 10.0
     align_heading_std: float = 3.0
+    gyro_rails: tuple | None = None
 
     def to_dict(self):
         d = asdict(self)
+        if d["gyro_rails"] is not None:
+            d["gyro_rails"] = [list(map(float, r)) for r in d["gyro_rails"]]
         if d["mag_ref"] is not None:
             d["mag_ref"] = [float(v) for v in d["mag_ref"]]
         return d
@@ -393,7 +404,9 @@ def noise_from_rest(log, seconds=20.0, base: NoiseConfig | None = None):
     med = np.median(head, axis=0)
     mad = np.median(np.abs(head - med), axis=0) * 1.4826
     floor = np.maximum(mad, 1e-12 + 1e-6 * np.abs(med))
-    dev = np.abs(g[: int(seconds * rate)] - med) > np.maximum(8 * floor, 3 * np.abs(np.diff(head, axis=0)).max(axis=0))
+    # a quantised output steps by a count or two at rest: that is not motion
+    bound = np.maximum(np.maximum(8 * floor, 3 * np.abs(np.diff(head, axis=0)).max(axis=0)), 2.5 * resolution(g))
+    dev = np.abs(g[: int(seconds * rate)] - med) > bound
     moving = np.flatnonzero(dev.any(axis=1))
     end = int(moving[0]) if len(moving) else min(len(t), int(seconds * rate))
     # step back from the first motion so that the rest does not include its onset

@@ -141,6 +141,8 @@ _FIELDS = [
     # rest detector (low-passed rate rad/s and specific force m/s^2, time steady s)
     ("motion_scale", 1), ("acc_y_mean", 3), ("rest_lp_w", 3), ("rest_lp_a", 3), ("rest_time", 1), ("rest_seeded", 1),
     ("rest_prev", 1),
+    # a clipped gyro: consecutive samples at each axis's rail, and the open interval's count of clipped samples
+    ("sat_run", 3), ("sat_n", 1),
     # magnetic reference (NED vectors, magnetometer unit) and disturbance bookkeeping (s)
     ("mag_ref", 3), ("mag_home", 3), ("mag_cand", 3), ("mag_cand_time", 1), ("mag_reject_time", 1), ("mag_disagree_time", 1),
     ("mag_disturbed", 1), ("mag_clearing", 1), ("mag_clear_time", 1),
@@ -153,7 +155,7 @@ _FIELDS = [
     # counters
     ("n_samples", 1), ("n_intervals", 1), ("n_acc", 1), ("n_acc_downweighted", 1), ("n_mag", 1),
     ("n_mag_rejected", 1), ("n_mag_forced", 1), ("n_rest", 1), ("n_mag_new_ref", 1), ("n_mag_offsets", 1), ("n_vel", 1),
-    ("n_vel_downweighted", 1), ("n_vel_unreferenced", 1),
+    ("n_vel_downweighted", 1), ("n_vel_unreferenced", 1), ("n_gyro_clipped", 1),
     # outcome of the last closed interval
     ("last_acc_y", 3), ("last_acc_nis", 1), ("last_mag_y", 3), ("last_mag_nis", 1), ("last_vel_nis", 1), ("last_flags", 1),
     ("last_S", 9),
@@ -173,7 +175,8 @@ PARAMS = ["gyro_noise", "matrix_rw", "bias_rw", "acc_noise", "acc_bias", "vel_st
           "rest_min_t", "rest_tau", "rest_rate_std", "zupt_std", "init_time", "init_tilt_std",
           "init_heading_std", "max_open_time", "mag_learns_matrix", "mag_heading_th", "mag_heading_reject_time", "mag_bad_share", "motion_tau",
           "acc_offset_rw", "gap_ang_acc", "nominal_dt", "vel_aid_std", "declination", "declination_std", "aid_heading_hold", "align_heading_std", "mag_clear_time", "mag_offset",
-          "acc_offset_hold", "rest_quant_std"]
+          "acc_offset_hold", "rest_quant_std", "sat_lo_x", "sat_lo_y", "sat_lo_z", "sat_hi_x", "sat_hi_y",
+          "sat_hi_z", "sat_excess"]
 PI = {name: i for i, name in enumerate(PARAMS)}
 
 # flags of an update interval (``last_flags`` and the batch result's ``flags``): bit values
@@ -333,6 +336,29 @@ def predict(s, p, u0, u1, u2, dt):
         for i in range(3):
             for j in range(3):
                 Qa[i * 3 + j] += qa * (A[i, 0] * A[j, 0] + A[i, 1] * A[j, 1] + A[i, 2] * A[j, 2])
+        # an axis at its rail (sat_lo/sat_hi, output unit) read less than it turned: the rate beyond is unknown
+        # (1-sigma sat_excess times the rail's distance from b) and the same throughout the run, so the hidden
+        # rotation grows with the run's length (the k-th sample adds 2k - 1 times one sample's variance), up to
+        # the error state's linear range (0.5 rad)
+        u = (u0, u1, u2)
+        clipped = False
+        for i in range(3):
+            ui = u[i]
+            if ui >= p[P_sat_hi_x + i] or ui <= p[P_sat_lo_x + i]:
+                clipped = True
+                s[O_sat_run + i] += 1.0
+                k = s[O_sat_run + i]
+                sig = p[P_sat_excess] * abs(ui - b[i])
+                if sig * k * dt < 0.5:
+                    v = sig * sig * (2.0 * k - 1.0) / (dt * dt)
+                    for r in range(3):
+                        for c in range(3):
+                            Qa[r * 3 + c] += v * A[r, i] * A[c, i]
+            else:
+                s[O_sat_run + i] = 0.0
+        if clipped:
+            s[O_sat_n] += 1.0
+            s[O_n_gyro_clipped] += 1.0
         # a gap in the samples: the rate over it is held, and the rotation it hides is uncertain in every
         # direction (world frame)
         sg = gap_rotation_std(dt, p[P_nominal_dt], p[P_gap_ang_acc])
@@ -1093,6 +1119,9 @@ def close_interval(s, p):
     cal_mask = np.ones(NX, dtype=np.bool_)
     if s[O_dec_open] > 0.5 and P[2, 2] > p[P_aid_heading_hold] ** 2:
         cal_mask[CAL_FIRST:CAL_END] = False
+    # an interval with clipped gyro samples says nothing about D and b: its rotation is partly unknown
+    if s[O_sat_n] > 0.0:
+        cal_mask[CAL_FIRST:CAL_END] = False
     # Ornstein-Uhlenbeck velocity step
     phi = math.exp(-T / p[P_vel_tau])
     for i in range(3, 6):
@@ -1234,6 +1263,7 @@ def _open_interval(s):
     s[O_mag_bad] = 0.0
     s[O_rate_sum] = 0.0
     s[O_rest_all] = 1.0
+    s[O_sat_n] = 0.0
 
 
 @njit(cache=_CACHE)

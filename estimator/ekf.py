@@ -39,7 +39,8 @@ from .config import DECLINATION_GIVEN_STD_DEG, EKFOptions, NoiseConfig, config_f
 STATE_VERSION = 10
 #: the kernel's counters: CAL.json's diagnostics under these names, ``n_updates`` without the ``n_``
 _COUNTERS = ("n_samples", "n_intervals", "n_acc", "n_acc_downweighted", "n_mag", "n_mag_rejected", "n_mag_forced",
-             "n_rest", "n_mag_new_ref", "n_mag_offsets", "n_vel", "n_vel_downweighted", "n_vel_unreferenced")
+             "n_rest", "n_mag_new_ref", "n_mag_offsets", "n_vel", "n_vel_downweighted", "n_vel_unreferenced",
+             "n_gyro_clipped")
 #: fields of the kernel state that describe the last interval's outcome (outputs, not needed to resume)
 _OUTCOME = {"last_acc_y", "last_acc_nis", "last_mag_y", "last_mag_nis", "last_vel_nis", "last_flags", "last_S"}
 
@@ -52,6 +53,18 @@ def _nominal(s):
     ref = part("mag_ref")
     return np.concatenate([qt.to_rotvec(part("q")), part("v"), part("v_c"), part("D"), part("b"), part("ba"),
                            [math.atan2(ref[1], ref[0])], np.zeros(9)])[:, None]
+
+
+def _rails(rails):
+    """The kernel's ``sat_lo_*``/``sat_hi_*`` from ``EKFOptions.gyro_rails`` (-/+1e300, finite as the state's
+    parameters must be: no rail)."""
+    lo, hi = np.full(3, -1e300), np.full(3, 1e300)
+    if rails is not None:
+        r = np.asarray(rails, dtype=float)
+        if r.shape != (3, 2) or np.isnan(r).any() or np.any(r[:, 0] >= r[:, 1]):
+            raise ValueError(f"gyro_rails must be ((lo_x, hi_x), (lo_y, hi_y), (lo_z, hi_z)) with lo < hi, got {rails!r}")
+        lo, hi = np.clip(r[:, 0], -1e300, 1e300), np.clip(r[:, 1], -1e300, 1e300)
+    return {f"sat_{side}_{a}": float(v[i]) for side, v in (("lo", lo), ("hi", hi)) for i, a in enumerate("xyz")}
 
 
 class EKFResult(TypedDict):
@@ -165,7 +178,8 @@ class GyroCalEKF(ExtendedKalmanFilter):
             max_open_time=o.max_open_time, mag_learns_matrix=float(o.mag_learns_matrix),
             mag_heading_th=math.radians(o.mag_heading_th), mag_heading_reject_time=o.mag_heading_reject_time,
             mag_bad_share=o.mag_bad_share, mag_clear_time=o.mag_clear_time, mag_offset=float(o.mag_offset), motion_tau=n.motion_tau, acc_offset_rw=n.acc_offset_rw,
-            acc_offset_hold=n.acc_offset_hold, rest_quant_std=n.rest_quant_std,
+            acc_offset_hold=n.acc_offset_hold, rest_quant_std=n.rest_quant_std, sat_excess=n.sat_excess,
+            **_rails(o.gyro_rails),
             gap_ang_acc=n.gap_ang_acc, nominal_dt=1.0 / self.rate, vel_aid_std=n.vel_aid_std,
             declination=math.radians(o.declination or 0.0), aid_heading_hold=math.radians(o.aid_heading_hold),
             align_heading_std=math.radians(o.align_heading_std),

@@ -240,13 +240,17 @@ class WindowSolution:
 class _Grid:
     """Knots and bias segments of a window: ``seg`` (K-1,) the segment of each knot interval, ``seg_t`` (S,)
     their mid times; ``gap_var`` (K-1,) rad^2, the variance of the rotation that the gaps in the samples of each
-    knot interval hide (:func:`estimator.core.gap_rotation_std`, the EKF's)."""
+    knot interval hide (:func:`estimator.core.gap_rotation_std`, the EKF's); ``clip_var`` (K-1,) (output unit
+    s)^2, the variance of the rotation its clipped gyro samples hide (``EKFOptions.gyro_rails``: the rate beyond
+    a rail unknown, ``NoiseConfig.sat_excess`` times the rail's distance from the resting output, the same through
+    the run, as the EKF's)."""
 
     knots: np.ndarray
     step: int
     seg: np.ndarray
     seg_t: np.ndarray
     gap_var: np.ndarray
+    clip_var: np.ndarray
 
     @property
     def K(self):
@@ -257,7 +261,7 @@ class _Grid:
         return len(self.seg_t)
 
     @classmethod
-    def of(cls, t, knots, step, bias_rw, bias_segment, gap_ang_acc):
+    def of(cls, t, knots, step, bias_rw, bias_segment, gap_ang_acc, gyro=None, rails=None, sat_excess=0.5):
         K = len(knots)
         S = max(1, int(round((t[knots[-1]] - t[knots[0]]) / bias_segment))) if bias_rw > 0 else 1
         per = int(np.ceil((K - 1) / S))
@@ -270,7 +274,18 @@ class _Grid:
         gap_var = np.zeros(K - 1)
         np.add.at(gap_var, np.minimum(np.searchsorted(knots, gaps, side="right") - 1, K - 2),
                   [gap_rotation_std(float(step_dt[j]), dn, gap_ang_acc) ** 2 for j in gaps])
-        return cls(knots, step, seg, np.array([mid[seg == j].mean() for j in range(S)]), gap_var)
+        clip_var = np.zeros(K - 1)
+        if rails is not None and gyro is not None:
+            r = np.asarray(rails, dtype=float)
+            g = np.asarray(gyro, dtype=float)[knots[0]:knots[-1]]
+            iv = np.minimum(np.searchsorted(knots, np.arange(knots[0], knots[-1]), side="right") - 1, K - 2)
+            rest_level = np.median(g, axis=0)
+            for i in range(3):
+                for rail, hit in ((r[i, 0], g[:, i] <= r[i, 0]), (r[i, 1], g[:, i] >= r[i, 1])):
+                    if np.isfinite(rail) and hit.any():
+                        n = np.bincount(iv[hit], minlength=K - 1)
+                        clip_var += (sat_excess * abs(rail - rest_level[i]) * n * dn) ** 2
+        return cls(knots, step, seg, np.array([mid[seg == j].mean() for j in range(S)]), gap_var, clip_var)
 
 
 @dataclass
@@ -381,7 +396,7 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
     # not pin b to it (the EKF lets b jump at a rest's ends instead)
     n_rest = int(np.count_nonzero(rest))
     rest_var = np.where(rest, n_rest * (cfg.rest_quant_std * dts) ** 2, 0.0)
-    w_gyro = 1.0 / np.sqrt(cfg.gyro_noise**2 * dts + scale**2 * grid.gap_var + rest_var)
+    w_gyro = 1.0 / np.sqrt(cfg.gyro_noise**2 * dts + scale**2 * grid.gap_var + rest_var + grid.clip_var)
     gyro = np.hstack([A, qt.conjugate(pre.dq), pre.jac.reshape(-1, 36), np.broadcast_to(lin.D, (K - 1, 9)),
                       w_gyro[:, None]])
     # motion: the accelerometer's velocity increment and the Ornstein-Uhlenbeck velocity prior (the EKF's)
@@ -475,7 +490,8 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
         raise ValueError(f"mag_mode must be one of {', '.join(MAG_MODES)}, not {opts.mag_mode!r}")
     if cfg.smoother_acc_bias not in ("estimate", "consider"):
         raise ValueError(f"unknown smoother_acc_bias {cfg.smoother_acc_bias!r}; use 'estimate' or 'consider'")
-    grid = _Grid.of(t, win.knots, win.step, cfg.bias_rw, opts.bias_segment, cfg.gap_ang_acc)
+    grid = _Grid.of(t, win.knots, win.step, cfg.bias_rw, opts.bias_segment, cfg.gap_ang_acc, gyro=log.gyro,
+                    rails=opts.ekf.gyro_rails, sat_excess=cfg.sat_excess)
     prior = win.prior
     theta = np.asarray(win.theta_lin, float)
     qbar = qt.normalize(win.knot_quat)

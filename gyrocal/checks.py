@@ -110,6 +110,46 @@ def check_saturation(log: ImuLog, min_run=3, many_s=0.2, spike=10.0):
     quantisation makes (3 samples at a level far from the rails), or the samples near the top of smooth,
     repeated rate peaks.  Units: the gyro as stored (rad/s or counts); ``many_s`` in s.
     """
+    src = log.meta.get("source", "log")
+    used = _calibration_span(log) if len(log.gyro) >= min_run else (0, 0)
+    for rail in _clipped_levels(log, min_run, many_s, spike):
+        runs = rail["runs"]
+        if all(b < used[0] or a > used[1] for a, b in runs):
+            log.meta.setdefault("check_warnings", []).append(
+                f"{src}: gyro axis {rail['axis']} is saturated: {rail['what']}; outside the calibration (before the "
+                f"first or after the last rest window, {where(log, used[0])} to {where(log, used[1])}): ignored")
+            continue
+        raise InputError(f"{src}: gyro axis {rail['axis']} is saturated: {rail['what']}; the rotation rate there is "
+                         "unknown. Repeat the rotations more slowly, or set the gyro to a larger full-scale range")
+
+
+def saturation_rails(log: ImuLog, min_run=3, many_s=0.2, spike=10.0):
+    """The rails at which :func:`check_saturation` finds the gyro clipped, as ``EKFOptions.gyro_rails``:
+    ``(((lo_x, hi_x), (lo_y, hi_y), (lo_z, hi_z)), lines)`` in the gyro's stored unit, a sample at or beyond a
+    rail being clipped (-inf/inf where an axis is not), and one line per clipped rail saying where; ``(None,
+    [])`` when no axis is.  A rail that still shows a little noise starts where its band does."""
+    rails = np.array([[-np.inf, np.inf]] * 3)
+    lines = []
+    gyro = np.asarray(log.gyro)
+    rest_level = np.median(gyro, axis=0) if len(gyro) else np.zeros(3)
+    for rail in _clipped_levels(log, min_run, many_s, spike):
+        k = "xyz".index(rail["axis"])
+        # a filter must not take a quiet log's extremes for a range's end: a rail lies beyond the resting output
+        # by many times the axis's noise
+        far = 50.0 * max(_noise(gyro[:, k]), 1e-12)
+        if (rail["threshold"] - rest_level[k]) * (1 if rail["top"] else -1) < far:
+            continue
+        rails[k, 1 if rail["top"] else 0] = rail["threshold"]
+        lines.append(f"gyro axis {rail['axis']} is saturated: {rail['what']}")
+    if not lines:
+        return None, []
+    return tuple((float(lo), float(hi)) for lo, hi in rails), lines
+
+
+def _clipped_levels(log: ImuLog, min_run, many_s, spike):
+    """Each clipped rail of :func:`check_saturation`'s rules: dicts with ``axis`` ('x'...), ``top`` (the largest
+    value, else the smallest), ``threshold`` (a sample at or beyond it is clipped), ``runs`` (first, last sample
+    of each run) and ``what`` (a sentence saying so)."""
     gyro = np.asarray(log.gyro)
     if len(gyro) < min_run:
         return
@@ -118,22 +158,10 @@ def check_saturation(log: ImuLog, min_run=3, many_s=0.2, spike=10.0):
     unit = log.units.get("gyro", "rad/s")
     rate = log.mean_rate if np.isfinite(log.mean_rate) else log.rate
     many = max(int(round(many_s * rate)), 10)
-    src = log.meta.get("source", "log")
-    used = _calibration_span(log)
-
-    def refuse(message, runs):
-        if all(b < used[0] or a > used[1] for a, b in runs):
-            log.meta.setdefault("check_warnings", []).append(
-                message.split("; the rotation rate there is unknown")[0].split(": a rail that")[0]
-                + f"; outside the calibration (before the first or after the last rest window, "
-                f"{where(log, used[0])} to {where(log, used[1])}): ignored")
-            return
-        raise InputError(message)
-
     for k, name in enumerate("xyz"):
         x = gyro[:, k]
         band = 4.0 * _noise(x)
-        for level in (x.max(), x.min()):
+        for level, top in ((x.max(), True), (x.min(), False)):
             # a flat top at the resting level is a quiet axis, not a clipped one
             if abs(level - rest_level[k]) <= 0.5 * spread[k] or spread[k] == 0:
                 continue
@@ -141,12 +169,9 @@ def check_saturation(log: ImuLog, min_run=3, many_s=0.2, spike=10.0):
             n = sum(b - a + 1 for a, b in runs)
             if runs and (n >= many or _at_rail(level, x)):
                 first = runs[0]
-                refuse(
-                    f"{src}: gyro axis {name} is saturated: {n} samples in {len(runs)} "
-                    f"flat-topped run(s) sit exactly at its extreme value {level:.6g} {unit}, the first from "
-                    f"{where(log, first[0])} to {where(log, first[1])}; the rotation rate there is unknown. "
-                    "Repeat the rotations more slowly, or set the gyro to a larger full-scale range", runs
-                )
+                yield dict(axis=name, top=top, threshold=float(level), runs=runs,
+                           what=f"{n} samples in {len(runs)} flat-topped run(s) sit exactly at its extreme value "
+                                f"{level:.6g} {unit}, the first from {where(log, first[0])} to {where(log, first[1])}")
                 continue
             if band <= 0:
                 continue
@@ -157,13 +182,11 @@ def check_saturation(log: ImuLog, min_run=3, many_s=0.2, spike=10.0):
                 continue
             first = max(near, key=lambda r: r[1] - r[0])
             held = x[dist <= band]
-            refuse(
-                f"{src}: gyro axis {name} is saturated: {n_in} samples in {len(near)} run(s) sit at "
-                f"{held.mean():.6g} +- {held.std():.2g} {unit}, within {band:.2g} {unit} of its extreme value "
-                f"{level:.6g} {unit} (the longest from {where(log, first[0])} to {where(log, first[1])}): a rail "
-                "that still shows a little noise; the rotation rate there is unknown. Repeat the rotations more "
-                "slowly, or set the gyro to a larger full-scale range", near
-            )
+            yield dict(axis=name, top=top, threshold=float(level - band if top else level + band), runs=near,
+                       what=f"{n_in} samples in {len(near)} run(s) sit at {held.mean():.6g} +- {held.std():.2g} "
+                            f"{unit}, within {band:.2g} {unit} of its extreme value {level:.6g} {unit} (the longest "
+                            f"from {where(log, first[0])} to {where(log, first[1])}): a rail that still shows a "
+                            f"little noise")
 
 
 def _calibration_span(log: ImuLog):

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 # the estimator, numpy and the writers are imported inside run(): `gyrocal --help` must stay fast
 import os
+import sys
 
 from .common import add_log_options, print_warnings, read_log
 
@@ -122,7 +123,7 @@ def run(args):
     from initcal.model import PARAMETER_NAMES, GyroCalibration
 
     from ..atomic import write_text
-    from ..checks import check_output_path
+    from ..checks import check_output_path, saturation_rails
 
     marks.append((time.perf_counter(), time.process_time()))  # imports
     for path in filter(None, (args.out, args.attitude_out)):
@@ -148,7 +149,7 @@ def run(args):
             if getattr(args, name, None) is not None:
                 print(f"gyrocal: warning: --{name.replace('_', '-')} is retired and has no effect: the velocity "
                       f"model (--profile, --vel-std, --vel-tau) and the magnetic disturbance detection replace it",
-                      file=__import__("sys").stderr)
+                      file=sys.stderr)
     log.validate(getattr(args, "max_gap", None), source=args.log)
     acc_cal, acc_note = _accelerometer_calibration(args)
     if acc_cal is not None:
@@ -167,7 +168,7 @@ def run(args):
     if profile != "vehicle" and log.has_vel and not args.quiet:
         print(f"gyrocal: warning: {args.log}: --profile {profile} with a velocity aid: its velocity prior (a motion "
               f"that returns to rest within a fraction of a second) contradicts the measured velocities; the "
-              f"vehicle profile is the one for an aided log", file=__import__("sys").stderr)
+              f"vehicle profile is the one for an aided log", file=sys.stderr)
     # the presets are for a rad/s gyro: their output-unit knobs follow the gyro's scale (counts, deg/s)
     out_scale = (args.nominal_scale if init is None and args.nominal_scale
                  else float(np.mean(np.abs(np.diag(init.matrix)))) if init is not None else 1.0)
@@ -201,14 +202,18 @@ def run(args):
                 print(f"gyrocal: warning: {args.log}: no rest at the start to measure the gyro's offset; the bias "
                       f"starts from the log's median output {np.round(b0, 1).tolist()} counts (1-sigma "
                       f"{0.1 * scale:.1f}); a log that starts still, or --init CAL.json, does better",
-                      file=__import__("sys").stderr)
+                      file=sys.stderr)
         init = GyroCalibration(D0, b0, cov, unit=unit, method="nominal")
     start = init
     log, mag_lag = _magnetometer_delay(args, log, start)
     mag = log.mag if args.mag != "off" else None
+    rails, clipped = saturation_rails(log)
+    if clipped and not args.quiet:
+        print(f"gyrocal: note: {args.log}: " + "; ".join(clipped) + ": the rotation beyond the range is taken as "
+              "unknown there, and those intervals do not change D or b", file=sys.stderr)
     ekf_options = dict(update_rate=args.update_rate, mag_mode=args.mag if mag is not None else "off",
                        mag_ref=tuple(_parse_ref(args.mag_ref)) if args.mag_ref else None,
-                       declination=getattr(args, "declination", None))
+                       declination=getattr(args, "declination", None), gyro_rails=rails)
     if log.has_vel:
         _check_aid_frame(args, log, start, noise, ekf_options)
     ekf = GyroCalEKF(start, noise, rate=log.rate, **ekf_options)
@@ -241,7 +246,7 @@ def run(args):
     if counts["vel_unreferenced"] and not counts["vel"] and not args.quiet:
         print(f"gyrocal: warning: {args.log}: the velocity aid was not used: without a magnetometer (the log has "
               f"none, or --mag off) its heading must come from horizontal manoeuvres (the aid's velocity changes "
-              f"against the accelerometer's), and this log has too few", file=__import__("sys").stderr)
+              f"against the accelerometer's), and this log has too few", file=sys.stderr)
     if log.has_vel and counts["vel"]:
         _check_aid_lag(args, log, res, ekf, cal, delay)
     if ekf.declination is not None:
@@ -279,7 +284,7 @@ def run(args):
         print(f"gyrocal: warning: {args.log}: {', '.join(n for n, _ in far)} moved more than 5 sigma of the start "
               f"({worst[0]}: {worst[1]:.0f} sigma): the motion model ({profile}) may not fit this log"
               + ("; for a flown or driven log use --profile vehicle" if profile != "vehicle" else ""),
-              file=__import__("sys").stderr)
+              file=sys.stderr)
     att_text = None
     if args.attitude_out:
         att_text = _attitude_csv(res["t"], res["quat"])

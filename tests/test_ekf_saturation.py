@@ -1,0 +1,76 @@
+"""A gyro clipped at the end of its range (``EKFOptions.gyro_rails``, found by
+:func:`gyrocal.checks.saturation_rails`): the rotation beyond the rail is taken as unknown and the clipped
+intervals do not change D or b.  Without the rails the filter reads the clipped rate as the true one and
+learns D from the tilt that leaves (measured: D 4-5x further from the truth than its start, 28-120 deg)."""
+import json
+
+import numpy as np
+import pytest
+
+from estimator import GyroCalEKF, noise_from_rest
+from estimator.config import factory_prior
+from gyrocal.checks import saturation_rails
+from gyrocal.cli import main
+from gyrocal.csvlog import write_csv
+from initcal import GyroCalibration
+from sim.benchmark import attitude_errors
+from sim.flight import offset_calibration, simulate_flight
+from sim.motion import HandheldConfig
+
+RAIL = 3.0  # rad/s, the clipped range
+
+
+@pytest.fixture(scope="module")
+def clipped():
+    """2 min of vigorous hand-held motion (1.5 rad/s RMS per axis) from a gyro whose range ends at 3 rad/s
+    (12 % of the samples clipped on some axis), true D 1-2 % off I."""
+    truth = offset_calibration(np.random.default_rng([5, 0]))
+    log = simulate_flight(HandheldConfig(duration=120.0, rate_rms=1.5), truth=truth, rng=np.random.default_rng(0))
+    log.gyro = np.clip(log.gyro, -RAIL, RAIL)
+    return log, truth
+
+
+def _run(log, rails):
+    noise, rest = noise_from_rest(log)
+    start = GyroCalibration(np.eye(3), np.asarray(rest["gyro_mean"]), factory_prior(np.eye(3)))
+    ekf = GyroCalEKF(start, noise, rate=log.rate, gyro_rails=rails)
+    res = ekf.run(log)
+    total = attitude_errors(res["quat"], log.truth["quat"], log.t > 10.0)[0]
+    return ekf, total
+
+
+def test_the_rails_are_found(clipped):
+    log, _ = clipped
+    rails, lines = saturation_rails(log)
+    assert np.allclose(rails, [(-RAIL, RAIL)] * 3)
+    assert len(lines) == 6 and all("flat-topped run(s) sit exactly at its extreme value" in s for s in lines)
+    assert saturation_rails(simulate_flight(HandheldConfig(duration=30.0), rng=np.random.default_rng(1))) == (None, [])
+
+
+def test_clipped_intervals_do_not_move_D(clipped):
+    log, truth = clipped
+    d0 = np.linalg.norm(np.eye(3) - truth.matrix)
+    ekf, total = _run(log, saturation_rails(log)[0])
+    assert np.linalg.norm(ekf.calibration.matrix - truth.matrix) < d0
+    assert total < 15.0, total
+    assert ekf.n_updates["gyro_clipped"] > 0.1 * len(log.t)
+    blind, blind_total = _run(log, None)  # the failure the rails remove
+    assert np.linalg.norm(blind.calibration.matrix - truth.matrix) > 2 * d0 and blind_total > 2 * total
+
+
+def test_refine_says_the_gyro_is_clipped(clipped, tmp_path, capsys):
+    log, _ = clipped
+    path = tmp_path / "clipped.csv"
+    write_csv(log, path)
+    out = tmp_path / "cal.json"
+    assert main(["refine", str(path), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "gyro axis x is saturated: " in err
+    assert "the rotation beyond the range is taken as unknown there, and those intervals do not change D or b" in err
+    assert json.loads(out.read_text())["gyro"]["diagnostics"]["n_gyro_clipped"] > 0
+
+
+def test_bad_rails_are_refused():
+    with pytest.raises(ValueError, match=r"gyro_rails must be \(\(lo_x, hi_x\), \(lo_y, hi_y\), \(lo_z, hi_z\)\) "
+                                         r"with lo < hi, got \(\(1, -1\), \(0, 1\), \(0, 1\)\)"):
+        GyroCalEKF(gyro_rails=((1, -1), (0, 1), (0, 1)))
