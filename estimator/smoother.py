@@ -129,7 +129,7 @@ class SmootherResult:
     t (N,) s and quat (N, 4): attitude body->NED at every sample; knot_t (K,) s, knot_quat (K, 4) and
     knot_velocity (K, 3) m/s NED: the decision knots; mag_field_ned (3,) in the magnetometer's unit (field mode;
     else None); residuals: :class:`SmootherResiduals`; stats: ``iterations`` (IPOPT, summed), ``outer``
-    (relinearisations), ``time`` (s, wall), ``status`` (IPOPT's last), ``n_knots``, ``cov_scale`` (the largest
+    (relinearisations), ``capped`` (those whose solve stopped at IPOPT's iteration limit and was relinearised about its iterate), ``time`` (s, wall), ``status`` (IPOPT's last), ``n_knots``, ``cov_scale`` (the largest
     group scale), ``windows`` (per window: ``steps`` per relinearisation (IPOPT iterations, largest change of
     (D, b) in prior sigmas, of the attitude in rad), ``chi2`` per residual group (``chi2``, residuals ``m``,
     leverage ``p``, scale ``s``), ``chi2_dof`` (all groups), ``cov_scale``, ``outliers`` (motion terms
@@ -541,7 +541,7 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
         fixed = np.r_[fixed, xl.indices("dba").ravel()]
 
     stats = {"iterations": 0, "outer": 0, "status": None, "n_knots": K, "bias_segments": grid.S, "ipopt_time": 0.0,
-             "mag_used": mag.mode != "off", "mag_mode": mag.mode, "steps": []}
+             "mag_used": mag.mode != "off", "mag_mode": mag.mode, "steps": [], "capped": 0}
     lam = 0.0 if cfg.robust_loss == "none" else 1.0
     inl_o, inl_m = np.ones(K - 1), np.ones(K)
     gate_o = float(chi2.ppf(cfg.chi2_gate, 3))
@@ -574,10 +574,15 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
         stats["iterations"] += int(st.get("iter_count", 0))
         stats["status"] = st.get("return_status")
         stats["outer"] = outer + 1
-        if stats["status"] not in _ACCEPTED:
+        x = np.asarray(sol["x"]).ravel()
+        # a linearisation far from the optimum (an EKF start that was degrees off while it learnt D) can take
+        # IPOPT past its iteration limit: its iterate is still a better point to linearise about, and the
+        # relinearisation's own test below decides convergence; any other stop is a failure
+        capped = stats["status"] == "Maximum_Iterations_Exceeded" and np.all(np.isfinite(x)) and outer + 1 < opts.max_outer
+        stats["capped"] += int(capped)
+        if stats["status"] not in _ACCEPTED and not capped:
             raise SmootherNotConverged(f"IPOPT stopped with status {stats['status']!r} after "
                                        f"{st.get('iter_count')} iterations (relinearisation {outer + 1})", stats)
-        x = np.asarray(sol["x"]).ravel()
         xs = xl.unpack(x)
         delta = xs["delta"]
         # the calibration's step in units of its prior sigma (unit-free: a deg/s gyro settles like a rad/s one)
@@ -618,7 +623,7 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
             rest = rests()
             lam = 0.0
             continue
-        if step_th < 1e-4 and step_att < 1e-5:
+        if step_th < 1e-4 and step_att < 1e-5 and not capped:
             break
     else:
         if not (step_th < 1e-3 and step_att < 1e-4):
@@ -953,6 +958,7 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
     stats = {
         "iterations": sum(s["iterations"] for s in windows),
         "outer": sum(s["outer"] for s in windows),
+        "capped": sum(s["capped"] for s in windows),
         "status": windows[-1]["status"],
         "time": time.perf_counter() - t_start,
         "n_knots": sum(s["n_knots"] for s in windows),

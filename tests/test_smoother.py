@@ -318,12 +318,25 @@ def test_hover_does_not_invent_matrix_information():
 
 # ------------------------------------------------------------------------------------------------- failures
 def test_non_converged_solve_raises_with_stats_and_no_answer(flight):
+    """IPOPT at its iteration limit on the last relinearisation allowed is a failure."""
     log = flight[0]
-    with pytest.raises(SmootherNotConverged, match=r"IPOPT stopped with status 'Maximum_Iterations_Exceeded'") as ei:
-        smooth(log.slice(0, 1500), PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, max_iter=1,
+    with pytest.raises(SmootherNotConverged, match=r"IPOPT stopped with status 'Maximum_Iterations_Exceeded' after "
+                                                   r"1 iterations \(relinearisation 2\)") as ei:
+        smooth(log.slice(0, 1500), PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, max_iter=1, max_outer=2,
                attitude_init="complementary")
     assert ei.value.stats["status"] == "Maximum_Iterations_Exceeded"
     assert not hasattr(ei.value, "calibration")
+
+
+def test_a_solve_at_its_iteration_limit_is_relinearised_about_its_iterate(flight):
+    """Before the last relinearisation, IPOPT's iterate at its limit is the next linearisation point (a start
+    degrees off, an EKF still learning D, takes more than 200 iterations; BROAD's 07 and 30 as 30-count logs): one
+    iteration per relinearisation then reaches the answer of the full solves."""
+    log = flight[0].slice(0, 1500)
+    full = smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, attitude_init="complementary")
+    capped = smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, max_iter=1, attitude_init="complementary")
+    assert capped.stats["capped"] > 0 and full.stats["capped"] == 0
+    assert np.abs(capped.calibration.vector - full.calibration.vector).max() < 0.05 * full.calibration.std.min()
 
 
 def test_relinearisation_that_does_not_settle_raises(flight):
