@@ -129,7 +129,8 @@ class SmootherResult:
     t (N,) s and quat (N, 4): attitude body->NED at every sample; knot_t (K,) s, knot_quat (K, 4) and
     knot_velocity (K, 3) m/s NED: the decision knots; mag_field_ned (3,) in the magnetometer's unit (field mode;
     else None); residuals: :class:`SmootherResiduals`; stats: ``iterations`` (IPOPT, summed), ``outer``
-    (relinearisations), ``capped`` (those whose solve stopped at IPOPT's iteration limit and was relinearised about its iterate), ``time`` (s, wall), ``status`` (IPOPT's last), ``n_knots``, ``cov_scale`` (the largest
+    (relinearisations), ``capped`` (those whose solve stopped at IPOPT's iteration limit and were relinearised
+    about its iterate), ``time`` (s, wall), ``status`` (IPOPT's last), ``n_knots``, ``cov_scale`` (the largest
     group scale), ``windows`` (per window: ``steps`` per relinearisation (IPOPT iterations, largest change of
     (D, b) in prior sigmas, of the attitude in rad), ``chi2`` per residual group (``chi2``, residuals ``m``,
     leverage ``p``, scale ``s``), ``chi2_dof`` (all groups), ``cov_scale``, ``outliers`` (motion terms
