@@ -24,6 +24,9 @@ import sys
 
 from .common import add_log_options, print_warnings, read_log
 
+#: rad/s, 1-sigma of a counts gyro's offset started from the log's median output (no rest at the start)
+NO_REST_BIAS_STD = 0.5
+
 #: options whose quantity the velocity model and the disturbance detection replace: accepted (scripts pass
 #: them), with a warning that they have no effect
 _RETIRED = ("acc_motion", "acc_gate", "matrix_learn_acc", "mag_disturbance")
@@ -195,13 +198,15 @@ def run(args):
             cov[9:, 9:] = np.diag([sig_b**2] * 3)
         elif unit == "counts":
             # a raw converter's offset (often half its range) is no factory tolerance: without a rest the start
-            # is the log's median output (rates average out over a recording) with 0.1 rad/s of doubt
+            # is the log's median output, with 0.5 rad/s of doubt: rates average out over a recording only
+            # roughly (a hand that turns the sensor one way fast and back slowly: BROAD's 34 re-read in counts
+            # has its median 0.8 rad/s off the offset)
             b0 = np.median(log.gyro, axis=0)
-            cov[9:, 9:] = np.diag([(0.1 * scale) ** 2] * 3)
+            cov[9:, 9:] = np.diag([(NO_REST_BIAS_STD * scale) ** 2] * 3)
             if not args.quiet:
                 print(f"gyrocal: warning: {args.log}: no rest at the start to measure the gyro's offset; the bias "
                       f"starts from the log's median output {np.round(b0, 1).tolist()} counts (1-sigma "
-                      f"{0.1 * scale:.1f}); a log that starts still, or --init CAL.json, does better",
+                      f"{NO_REST_BIAS_STD * scale:.1f}); a log that starts still, or --init CAL.json, does better",
                       file=sys.stderr)
         init = GyroCalibration(D0, b0, cov, unit=unit, method="nominal")
     start = init
