@@ -14,12 +14,13 @@ from their physics before the first run of this script).  The command, as a user
     gyrocal refine LOG.csv --out CAL2.json --attitude-out ATT.csv --gyro-unit counts --nominal-scale S [--smoother]
 
 References: VQF 6D (``vqf.VQF(Ts).updateBatch(gyr, acc)["quat6D"]``, its defaults) fed with the datasheet scale
-(``(raw - rest mean) / S``, the first 5 s being still) and with the true calibration.  Metric: BROAD's
+(``(raw - rest mean) / S``, the first 5 s being still; with ``--start-moving``, the log cut to start 0.5 s
+before its motion, the median output) and with the true calibration.  Metric: BROAD's
 inclination RMSE over the movement samples, degrees (a 6D estimate has no heading to judge).  Per trial and axis
 the learnt scale's error from the true one (%, with the reported 1-sigma) and whether it is closer to the truth
 than the datasheet on every axis.
 
-    python bench/counts_broad.py [--scale 30] [--bits 10] [--jobs 2] [--smoother] [--data DIR ...]
+    python bench/counts_broad.py [--scale 30] [--bits 10] [--jobs 2] [--smoother] [--start-moving] [--data DIR ...]
                                  [--out bench/results/counts_broad_S30.txt]
 """
 from __future__ import annotations
@@ -59,13 +60,18 @@ def vqf_inclination(gyr, data):
 
 
 def evaluate(job):
-    path, scale, bits, smoother, extra = job
+    path, scale, bits, smoother, extra, moving = job
     data = load_trial(path)
     trial = os.path.basename(path)[:2]
     raw, D, b, clipped = counts_log(data, scale, bits, int(trial))
+    if moving:  # no rest at the start: from 0.5 s before the first movement sample
+        k0 = max(0, int(np.argmax(data["movement"])) - int(0.5 * data["rate"]))
+        data = {k: v[k0:] if isinstance(v, np.ndarray) and len(v) == len(raw) else v for k, v in data.items()}
+        raw = raw[k0:]
     out = {"trial": trial, "clipped": clipped}
     n0 = int(5 * data["rate"])
-    out["VQF ds"] = vqf_inclination((raw - raw[:n0].mean(axis=0)) / scale, data)
+    zero = np.median(raw, axis=0) if moving else raw[:n0].mean(axis=0)
+    out["VQF ds"] = vqf_inclination((raw - zero) / scale, data)
     out["VQF true"] = vqf_inclination(np.linalg.solve(D, (raw - b).T).T, data)
     true = np.diag(D) / scale - 1
     with tempfile.TemporaryDirectory() as tmp:
@@ -134,6 +140,9 @@ def main():
     ap.add_argument("--smoother", action="store_true", help="also run --smoother")
     ap.add_argument("--data", action="append", default=[], help="another folder of BROAD trials")
     ap.add_argument("--trials", default="", help="comma-separated trial numbers (default all)")
+    ap.add_argument("--start-moving", action="store_true",
+                    help="cut each log to start 0.5 s before its motion: no rest to measure the offset on (VQF's "
+                         "zero is then the median output, as refine's start)")
     add_common_options(ap, os.path.join(RESULTS, "counts_broad.txt"))
     args = ap.parse_args()
     paths = sorted(p for d in [DATA, *args.data] for p in glob.glob(os.path.join(d, "*.hdf5")))
@@ -145,8 +154,10 @@ def main():
               f"{code_version()}; `gyrocal refine LOG.csv --gyro-unit counts --nominal-scale {args.scale:g}`"
               + (f" {' '.join(args.extra_args)}" if args.extra_args else "") + (f"; {args.note}" if args.note else ""),
               "Inclination RMSE over the movement, deg. T/H: BROAD's tuning/held-out trials for the 9D settings (none "
-              "of this bench's); N: not in ../shared/data/broad.", ""]
-    jobs = [(p, args.scale, args.bits, args.smoother, args.extra_args) for p in paths]
+              "of this bench's); N: not in ../shared/data/broad."
+              + (" Logs cut to start 0.5 s before the motion (no rest at the start)." if args.start_moving else ""),
+              ""]
+    jobs = [(p, args.scale, args.bits, args.smoother, args.extra_args, args.start_moving) for p in paths]
     report(header, lambda: (lambda rs: table(rs, names) + summary(rs, names))(parallel_map(evaluate, jobs, args.jobs)),
            args.out)
 
