@@ -364,18 +364,19 @@ def resolution(x):
     return out
 
 
-def _rest_std(x, sl):
+def _rest_std(x, sl, step=None):
     """Mean over the axes of the per-sample noise at the rest ``x[sl]``, never below the quantisation noise
-    ``step / sqrt(12)`` of the whole column (a converter whose noise is below one step reads a constant at rest,
-    yet errs by up to half a step, uniformly, as soon as the input moves)."""
+    ``step / sqrt(12)`` of the whole column (``step``: :func:`resolution` of ``x``; a converter whose noise is
+    below one step reads a constant at rest, yet errs by up to half a step, uniformly, as soon as the input
+    moves)."""
     std = np.std(x[sl], axis=0)
-    return float(np.mean(np.maximum(std, resolution(x) / math.sqrt(12.0))))
+    step = resolution(x) if step is None else step
+    return float(np.mean(np.maximum(std, step / math.sqrt(12.0))))
 
 
-def _rest_quantisation(g, sl):
+def _rest_quantisation(g, sl, step):
     """Mean over the axes of the bias error a rest's rounded readings leave after averaging (see
     ``NoiseConfig.rest_quant_std``): step/sqrt(12) damped by the dither of the rest's own noise."""
-    step = resolution(g)
     std = np.std(g[sl], axis=0)
     with np.errstate(divide="ignore", invalid="ignore"):
         damp = np.where(step > 0, np.exp(-2.0 * math.pi**2 * std**2 / np.where(step > 0, step, 1.0) ** 2), 0.0)
@@ -389,9 +390,9 @@ def noise_from_rest(log, seconds=20.0, base: NoiseConfig | None = None):
     (sigma from the first 0.5 s, robustly); shorter than 2 s: ``base`` is returned unchanged.  Returns
     ``(noise, info)``: ``noise`` is ``base`` with ``gyro_noise`` (output unit/sqrt(Hz)), ``acc_noise`` (m/s^2
     per sample), ``mag_noise`` (magnetometer unit per sample) and ``rest_quant_std`` (gyro output unit)
-    replaced by the measured values (never below
-    the quantisation noise of the data, :func:`resolution` / sqrt(12)), ``info`` says what was measured (``rest_s``, the rest's mean gyro
-    ``gyro_mean`` in output units: the bias at rest, ``gyro_resolution``: its step per axis, output units).
+    replaced by the measured values (never below the quantisation noise of the data, :func:`resolution` /
+    sqrt(12)), ``info`` says what was measured (``rest_s``, the rest's mean gyro ``gyro_mean`` in output units:
+    the bias at rest, ``gyro_resolution``: its step per axis, output units).
     """
     base = base or NoiseConfig()
     t = np.asarray(log.t, dtype=float)
@@ -405,7 +406,8 @@ def noise_from_rest(log, seconds=20.0, base: NoiseConfig | None = None):
     mad = np.median(np.abs(head - med), axis=0) * 1.4826
     floor = np.maximum(mad, 1e-12 + 1e-6 * np.abs(med))
     # a quantised output steps by a count or two at rest: that is not motion
-    bound = np.maximum(np.maximum(8 * floor, 3 * np.abs(np.diff(head, axis=0)).max(axis=0)), 2.5 * resolution(g))
+    step = resolution(g)
+    bound = np.maximum(np.maximum(8 * floor, 3 * np.abs(np.diff(head, axis=0)).max(axis=0)), 2.5 * step)
     dev = np.abs(g[: int(seconds * rate)] - med) > bound
     moving = np.flatnonzero(dev.any(axis=1))
     end = int(moving[0]) if len(moving) else min(len(t), int(seconds * rate))
@@ -414,7 +416,8 @@ def noise_from_rest(log, seconds=20.0, base: NoiseConfig | None = None):
     if end < 2 * rate:
         return base, {"rest_s": float(end / rate)}
     sl = slice(0, end)
-    changes = {"gyro_noise": _rest_std(g, sl) / math.sqrt(rate), "rest_quant_std": _rest_quantisation(g, sl)}
+    changes = {"gyro_noise": _rest_std(g, sl, step) / math.sqrt(rate),
+               "rest_quant_std": _rest_quantisation(g, sl, step)}
     acc = np.asarray(log.acc, dtype=float)
     if np.all(np.isfinite(acc[sl])):
         changes["acc_noise"] = max(_rest_std(acc, sl), 1e-4)
@@ -424,5 +427,5 @@ def noise_from_rest(log, seconds=20.0, base: NoiseConfig | None = None):
         if len(m[sl]) > 10:
             changes["mag_noise"] = max(_rest_std(m, sl), 1e-3 * float(np.median(np.linalg.norm(m[sl], axis=1))))
     info = {"rest_s": float((t[end - 1] - t[0])), "gyro_mean": np.mean(g[sl], axis=0).tolist(),
-            "gyro_resolution": resolution(g).tolist(), **changes}
+            "gyro_resolution": step.tolist(), **changes}
     return replace(base, **changes), info

@@ -62,7 +62,8 @@ def _rails(rails):
     if rails is not None:
         r = np.asarray(rails, dtype=float)
         if r.shape != (3, 2) or np.isnan(r).any() or np.any(r[:, 0] >= r[:, 1]):
-            raise ValueError(f"gyro_rails must be ((lo_x, hi_x), (lo_y, hi_y), (lo_z, hi_z)) with lo < hi, got {rails!r}")
+            raise ValueError(f"gyro_rails must be ((lo_x, hi_x), (lo_y, hi_y), (lo_z, hi_z)) with lo < hi, "
+                             f"got {rails!r}")
         lo, hi = np.clip(r[:, 0], -1e300, 1e300), np.clip(r[:, 1], -1e300, 1e300)
     return {f"sat_{side}_{a}": float(v[i]) for side, v in (("lo", lo), ("hi", hi)) for i, a in enumerate("xyz")}
 
