@@ -86,6 +86,10 @@ __all__ = ["smooth", "smooth_after_ekf", "ekf_initial", "SmootherResult", "Smoot
 #: machine precision relative to x": at the optimum to the precision the data allow; the relinearisation test
 #: (steps of D, b and attitude) still has to pass before anything is returned.
 _ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small")
+#: solves per window that may stop at IPOPT's iteration limit and be relinearised about their iterate: a start
+#: far off needs one or two (BROAD's 07 and 30 re-read in counts: one); more is a problem that does not settle,
+#: and a failure after minutes beats one after hours
+_MAX_CAPPED = 3
 #: weight of the heading gauge (first knot's rotation about the vertical) when nothing else fixes the heading
 _GAUGE_WEIGHT = 1e4
 #: Rademacher probes of the trace estimates tr(H^-1 H_g) (their relative error ~ sqrt(2 / (probes p_g)))
@@ -579,7 +583,8 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
         # a linearisation far from the optimum (an EKF start that was degrees off while it learnt D) can take
         # IPOPT past its iteration limit: its iterate is still a better point to linearise about, and the
         # relinearisation's own test below decides convergence; any other stop is a failure
-        capped = stats["status"] == "Maximum_Iterations_Exceeded" and np.all(np.isfinite(x)) and outer + 1 < opts.max_outer
+        capped = (stats["status"] == "Maximum_Iterations_Exceeded" and np.all(np.isfinite(x))
+                  and outer + 1 < opts.max_outer and stats["capped"] < _MAX_CAPPED)
         stats["capped"] += int(capped)
         if stats["status"] not in _ACCEPTED and not capped:
             raise SmootherNotConverged(f"IPOPT stopped with status {stats['status']!r} after "
