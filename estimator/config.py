@@ -88,9 +88,9 @@ class NoiseConfig:
     rest_quant_std: the error a rest's mean reading makes in the bias that no averaging removes, gyro output unit
         (0: none): a converter quieter than its step reads one rounded value throughout a rest, off the true rate
         by up to half a step (uniformly: step/sqrt(12)), and the same at every rest; noise enough to dither
-        removes it (by exp(-2 pi^2 sigma^2/step^2), Sheppard).  :func:`noise_from_rest` measures it; the rest
-        updates count it as common to all of them (the EKF: the k-th update's noise has k times its variance;
-        the smoother: each of the N rest terms N times);
+        removes it (by exp(-2 pi^2 sigma^2/step^2), Sheppard).  :func:`noise_from_rest` measures it; the EKF
+        lets b jump by it as a rest begins or ends, the smoother counts it as common to its N rest terms (each
+        N times);
     sat_excess: 1-sigma of the rate beyond a clipped gyro axis's rail (``EKFOptions.gyro_rails``), as a share
         of the rail's distance from the bias, unitless: a hand that turns the sensor past its range does so for a
         few tens of ms, rarely at more than 1.5 times the range;
@@ -364,20 +364,18 @@ def resolution(x):
     return out
 
 
-def _rest_std(x, sl, step=None):
-    """Mean over the axes of the per-sample noise at the rest ``x[sl]``, never below the quantisation noise
-    ``step / sqrt(12)`` of the whole column (``step``: :func:`resolution` of ``x``; a converter whose noise is
-    below one step reads a constant at rest, yet errs by up to half a step, uniformly, as soon as the input
-    moves)."""
-    std = np.std(x[sl], axis=0)
-    step = resolution(x) if step is None else step
-    return float(np.mean(np.maximum(std, step / math.sqrt(12.0))))
+def _rest_std(rest, step):
+    """Mean over the axes of the per-sample noise of the rest's samples ``rest`` (n, k), never below the
+    quantisation noise ``step / sqrt(12)`` (``step``: :func:`resolution` of the whole column; a converter whose
+    noise is below one step reads a constant at rest, yet errs by up to half a step, uniformly, as soon as the
+    input moves)."""
+    return float(np.mean(np.maximum(np.std(rest, axis=0), step / math.sqrt(12.0))))
 
 
-def _rest_quantisation(g, sl, step):
-    """Mean over the axes of the bias error a rest's rounded readings leave after averaging (see
-    ``NoiseConfig.rest_quant_std``): step/sqrt(12) damped by the dither of the rest's own noise."""
-    std = np.std(g[sl], axis=0)
+def _rest_quantisation(rest, step):
+    """Mean over the axes of the bias error the rest's rounded readings ``rest`` (n, 3) leave after averaging
+    (see ``NoiseConfig.rest_quant_std``): step/sqrt(12) damped by the dither of the rest's own noise."""
+    std = np.std(rest, axis=0)
     with np.errstate(divide="ignore", invalid="ignore"):
         damp = np.where(step > 0, np.exp(-2.0 * math.pi**2 * std**2 / np.where(step > 0, step, 1.0) ** 2), 0.0)
     return float(np.mean(step / math.sqrt(12.0) * damp))
@@ -416,16 +414,17 @@ def noise_from_rest(log, seconds=20.0, base: NoiseConfig | None = None):
     if end < 2 * rate:
         return base, {"rest_s": float(end / rate)}
     sl = slice(0, end)
-    changes = {"gyro_noise": _rest_std(g, sl, step) / math.sqrt(rate),
-               "rest_quant_std": _rest_quantisation(g, sl, step)}
+    changes = {"gyro_noise": _rest_std(g[sl], step) / math.sqrt(rate),
+               "rest_quant_std": _rest_quantisation(g[sl], step)}
     acc = np.asarray(log.acc, dtype=float)
     if np.all(np.isfinite(acc[sl])):
-        changes["acc_noise"] = max(_rest_std(acc, sl), 1e-4)
+        changes["acc_noise"] = max(_rest_std(acc[sl], resolution(acc)), 1e-4)
     if getattr(log, "mag", None) is not None:
         m = np.asarray(log.mag, dtype=float)
-        m = m[np.all(np.isfinite(m), axis=1)]
-        if len(m[sl]) > 10:
-            changes["mag_noise"] = max(_rest_std(m, sl), 1e-3 * float(np.median(np.linalg.norm(m[sl], axis=1))))
+        m_rest = m[sl][np.all(np.isfinite(m[sl]), axis=1)]  # a slower magnetometer's rows without a reading
+        if len(m_rest) > 10:
+            changes["mag_noise"] = max(_rest_std(m_rest, resolution(m)),
+                                       1e-3 * float(np.median(np.linalg.norm(m_rest, axis=1))))
     info = {"rest_s": float((t[end - 1] - t[0])), "gyro_mean": np.mean(g[sl], axis=0).tolist(),
             "gyro_resolution": step.tolist(), **changes}
     return replace(base, **changes), info

@@ -247,8 +247,8 @@ class _Grid:
     their mid times; ``gap_var`` (K-1,) rad^2, the variance of the rotation that the gaps in the samples of each
     knot interval hide (:func:`estimator.core.gap_rotation_std`, the EKF's); ``clip_var`` (K-1,) (output unit
     s)^2, the variance of the rotation its clipped gyro samples hide (``EKFOptions.gyro_rails``: the rate beyond
-    a rail unknown, ``NoiseConfig.sat_excess`` times the rail's distance from the resting output, the same through
-    the run, as the EKF's)."""
+    a rail unknown, ``NoiseConfig.sat_excess`` times the rail's distance from the resting output, as the EKF's,
+    and the same through the interval's samples; the EKF also carries it across intervals of one run)."""
 
     knots: np.ndarray
     step: int

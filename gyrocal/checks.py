@@ -130,14 +130,11 @@ def saturation_rails(log: ImuLog, min_run=3, many_s=0.2, spike=10.0):
     [])`` when no axis is.  A rail that still shows a little noise starts where its band does."""
     rails = np.array([[-np.inf, np.inf]] * 3)
     lines = []
-    gyro = np.asarray(log.gyro)
-    rest_level = np.median(gyro, axis=0) if len(gyro) else np.zeros(3)
     for rail in _clipped_levels(log, min_run, many_s, spike):
         k = "xyz".index(rail["axis"])
         # a filter must not take a quiet log's extremes for a range's end: a rail lies beyond the resting output
         # by many times the axis's noise
-        far = 50.0 * max(_noise(gyro[:, k]), 1e-12)
-        if (rail["threshold"] - rest_level[k]) * (1 if rail["top"] else -1) < far:
+        if (rail["threshold"] - rail["rest"]) * (1 if rail["top"] else -1) < 50.0 * max(rail["noise"], 1e-12):
             continue
         rails[k, 1 if rail["top"] else 0] = rail["threshold"]
         lines.append(f"gyro axis {rail['axis']} is saturated: {rail['what']}")
@@ -149,7 +146,8 @@ def saturation_rails(log: ImuLog, min_run=3, many_s=0.2, spike=10.0):
 def _clipped_levels(log: ImuLog, min_run, many_s, spike):
     """Each clipped rail of :func:`check_saturation`'s rules: dicts with ``axis`` ('x'...), ``top`` (the largest
     value, else the smallest), ``threshold`` (a sample at or beyond it is clipped), ``runs`` (first, last sample
-    of each run) and ``what`` (a sentence saying so)."""
+    of each run), ``what`` (a sentence saying so), ``rest`` (the axis's median output) and ``noise``
+    (:func:`_noise`)."""
     gyro = np.asarray(log.gyro)
     if len(gyro) < min_run:
         return
@@ -160,7 +158,8 @@ def _clipped_levels(log: ImuLog, min_run, many_s, spike):
     many = max(int(round(many_s * rate)), 10)
     for k, name in enumerate("xyz"):
         x = gyro[:, k]
-        band = 4.0 * _noise(x)
+        noise = _noise(x)
+        band = 4.0 * noise
         for level, top in ((x.max(), True), (x.min(), False)):
             # a flat top at the resting level is a quiet axis, not a clipped one
             if abs(level - rest_level[k]) <= 0.5 * spread[k] or spread[k] == 0:
@@ -169,7 +168,7 @@ def _clipped_levels(log: ImuLog, min_run, many_s, spike):
             n = sum(b - a + 1 for a, b in runs)
             if runs and (n >= many or _at_rail(level, x)):
                 first = runs[0]
-                yield dict(axis=name, top=top, threshold=float(level), runs=runs,
+                yield dict(axis=name, top=top, threshold=float(level), runs=runs, rest=rest_level[k], noise=noise,
                            what=f"{n} samples in {len(runs)} flat-topped run(s) sit exactly at its extreme value "
                                 f"{level:.6g} {unit}, the first from {where(log, first[0])} to {where(log, first[1])}")
                 continue
@@ -183,6 +182,7 @@ def _clipped_levels(log: ImuLog, min_run, many_s, spike):
             first = max(near, key=lambda r: r[1] - r[0])
             held = x[dist <= band]
             yield dict(axis=name, top=top, threshold=float(level - band if top else level + band), runs=near,
+                       rest=rest_level[k], noise=noise,
                        what=f"{n_in} samples in {len(near)} run(s) sit at {held.mean():.6g} +- {held.std():.2g} "
                             f"{unit}, within {band:.2g} {unit} of its extreme value {level:.6g} {unit} (the longest "
                             f"from {where(log, first[0])} to {where(log, first[1])}): a rail that still shows a "
@@ -428,9 +428,10 @@ def magnetometer_lag(t, omega, mag, max_lag=0.1, window=0.05, norm_band=0.1):
     the field's inhomogeneity.  ``t`` s (N,), ``omega`` (N, 3) rad/s (calibrated gyro), ``mag`` (N, 3) any unit,
     NaN rows without a reading (a row that repeats the one before is a held value, not a reading: a slower
     magnetometer's lag is that of its new samples, :func:`new_readings`).  Returns ``(lag s, its 1-sigma s,
-    windows used)``; NaN lag when there are fewer than 50 windows, the best lag is at the grid's edge, its 1-sigma is above a fifth of ``max_lag`` or the
-    kinematics explain less than a fifth of the windows' field changes (too little rotation to tell: at rest,
-    where the changes are the sensor's noise, 2 %; BROAD's trials 0.24-0.96)."""
+    windows used)``; NaN lag when there are fewer than 50 windows, the best lag is at the grid's edge, its
+    1-sigma is above a fifth of ``max_lag`` or the kinematics explain less than a fifth of the windows' field
+    changes (too little rotation to tell: at rest, where the changes are the sensor's noise, 2 %; BROAD's trials
+    0.24-0.96)."""
     t = np.asarray(t, dtype=float)
     omega = np.asarray(omega, dtype=float)
     mag = np.asarray(mag, dtype=float)

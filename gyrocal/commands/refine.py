@@ -341,7 +341,6 @@ def _magnetometer_delay(args, log, start):
     rotations (10 rad/s, 9-14 ms) up to 8 deg of heading, which the filter rejected as disturbed.  The input
     file is not touched."""
     import dataclasses
-    import sys
 
     import numpy as np
 
