@@ -18,8 +18,10 @@ Error state (34), the state of ``P``::
     dpsi (24)    heading error of the reference field, rad, about NED down (its true heading is psi_ref + dpsi):
                  0 with zero variance (the world frame's north is the field's) until a velocity aid arrives,
                  whose frame is true north; then opened by ``declination_std`` (the magnetic declination)
-    e   (25:34)  vec(E), the accelerometer's scale and misalignment error, row-major (it reads (I + E) f):
-                 a Schmidt consider state (prior ``acc_matrix_std``, never updated, E = 0 nominally)
+    e   (25:34)  vec(E_true - E), the accelerometer's scale and misalignment error, row-major (it reads
+                 (I + E) f + ba; prior ``acc_matrix_std``, constant): its symmetric part is learnt as gravity
+                 turns in the body; its antisymmetric part, a rotation between the two triads, is not
+                 observable and keeps its prior, which D's skew part then shares
 
 Per sample (raw gyro ``u``, step ``dt``; :func:`predict`)::
 
@@ -49,10 +51,11 @@ Per update interval of length ``T`` (:func:`close_interval`):
   rotation, and leak into D.  ``acc_bias`` is what remains per interval (scale error, misalignment,
   vibration rectification).  While the motion scale exceeds ``acc_offset_hold`` the accelerometer's update
   leaves ``ba`` alone (its gain rows zeroed, Joseph form): a swinging hand's lever-arm acceleration is a
-  body-frame mean then, one with the bias.  The accelerometer's scale and misalignment errors ``E`` are considered, not
-  estimated: gravity is the reference D is learnt against, so D can be no better than the accelerometer's
-  calibration (its antisymmetric part, a rotation between the two sensors, is not observable at all), and the
-  covariance of D says so.
+  body-frame mean then, one with the bias (and ``E``, held with it).  The accelerometer's scale and misalignment
+  error ``E`` is a state too (each sample is read as ``inv(I + E) (acc - ba)``): gravity is the reference D is
+  learnt against, so an accelerometer off by more than its prior would otherwise pass its error into D with a
+  covariance that does not know it; its antisymmetric part (a rotation between the two sensors) is not
+  observable at all and stays at its prior, and the covariance of D's skew part says so.
 
   Linear acceleration is the derivative of a bounded velocity: it is absorbed by ``v`` as far as the OU prior
   allows, and only the part that persists (a tilt error makes ``v`` grow by ``g`` per second per rad) corrects
@@ -123,11 +126,13 @@ ATT, VEL, VCL, MAT, BIA, ACB, ACM = (slice(0, 3), slice(3, 6), slice(6, 9), slic
                                      slice(21, 24), slice(25, 34))
 DEC = 24  #: the reference field's heading error
 CAL_FIRST, CAL_END = MAT.start, ACB.stop  #: D, b and the accelerometer's bias: what a held update does not change
-N_CONSIDER = 25  #: error states from here on are consider states: never updated
+N_CONSIDER = NX  #: error states from here on are consider states: never updated (none)
 
 #: name -> size of each field of the state vector ``s``, in order.
 _FIELDS = [
-    ("q", 4), ("v", 3), ("v_c", 3), ("D", 9), ("M", 9), ("b", 3), ("ba", 3), ("P", NX * NX),
+    ("q", 4), ("v", 3), ("v_c", 3), ("D", 9), ("M", 9), ("b", 3), ("ba", 3),
+    # the accelerometer's scale and misalignment error E (it reads (I + E) f + ba) and inv(I + E)
+    ("E", 9), ("Ei", 9), ("P", NX * NX),
     # the open update interval
     ("S", 36), ("S_dt", 36), ("Q_att", 9), ("T", 1), ("n", 1),
     ("dv", 3), ("acc_C", 9), ("acc_G", 27), ("acc_dt2", 1), ("acc_T", 1), ("acc_n", 1), ("acc_since", 1),
@@ -585,7 +590,11 @@ def accumulate(s, p, acc, has_acc, mag, has_mag, dt):
     quat_to_matrix(s[O_q:O_q + 4], R)
     if has_acc:
         ba = s[O_ba:O_ba + 3]
-        c0, c1, c2 = acc[0] - ba[0], acc[1] - ba[1], acc[2] - ba[2]
+        Ei = s[O_Ei:O_Ei + 9]
+        e0, e1, e2 = acc[0] - ba[0], acc[1] - ba[1], acc[2] - ba[2]
+        c0 = Ei[0] * e0 + Ei[1] * e1 + Ei[2] * e2
+        c1 = Ei[3] * e0 + Ei[4] * e1 + Ei[5] * e2
+        c2 = Ei[6] * e0 + Ei[7] * e1 + Ei[8] * e2
         fw0 = R[0, 0] * c0 + R[0, 1] * c1 + R[0, 2] * c2
         fw1 = R[1, 0] * c0 + R[1, 1] * c1 + R[1, 2] * c2
         fw2 = R[2, 0] * c0 + R[2, 1] * c1 + R[2, 2] * c2
@@ -694,6 +703,18 @@ def _rotate_z(x, c, sn):
 
 
 @njit(cache=_CACHE)
+def set_acc_matrix(s):
+    """``Ei = inv(I + E)`` from the state's E (the accelerometer's sample is ``Ei (acc - ba)``)."""
+    A = np.empty(9)
+    for i in range(9):
+        A[i] = s[O_E + i]
+    A[0] += 1.0
+    A[4] += 1.0
+    A[8] += 1.0
+    inv3(A, s[O_Ei:O_Ei + 9])
+
+
+@njit(cache=_CACHE)
 def _inject(s, dx):
     """Apply the error-state estimate ``dx`` (NX) to the nominal state and reset the covariance."""
     q = s[O_q:O_q + 4]
@@ -706,7 +727,9 @@ def _inject(s, dx):
         s[O_ba + i] += dx[21 + i]
     for i in range(9):
         s[O_D + i] += dx[9 + i]
+        s[O_E + i] += dx[ACM.start + i]
     inv3(s[O_D:O_D + 9], s[O_M:O_M + 9])
+    set_acc_matrix(s)
     if dx[DEC] != 0.0:  # the reference field's heading (and the first field's and the candidate's, same frame)
         c, sn = math.cos(dx[DEC]), math.sin(dx[DEC])
         for o in (O_mag_ref, O_mag_home, O_mag_cand):
@@ -867,6 +890,7 @@ def _mag_update(s, p, mw, n, forced, window=0.0):
         mask[i] = False
     for i in range(21, 24):  # the field says nothing about the accelerometer (only through tilt, which it must not set)
         mask[i] = False
+    mask[ACM] = False
     hold = forced or window > 0.0
     if hold or p[P_mag_learns_matrix] == 0.0:
         for i in range(9, 18):
@@ -1119,9 +1143,11 @@ def close_interval(s, p):
     cal_mask = np.ones(NX, dtype=np.bool_)
     if s[O_dec_open] > 0.5 and P[2, 2] > p[P_aid_heading_hold] ** 2:
         cal_mask[CAL_FIRST:CAL_END] = False
+        cal_mask[ACM] = False
     # an interval with clipped gyro samples says nothing about D and b: its rotation is partly unknown
     if s[O_sat_n] > 0.0:
         cal_mask[CAL_FIRST:CAL_END] = False
+        cal_mask[ACM] = False
     # Ornstein-Uhlenbeck velocity step
     phi = math.exp(-T / p[P_vel_tau])
     for i in range(3, 6):
@@ -1158,6 +1184,7 @@ def close_interval(s, p):
             # aid's, keeps it)
             acc_mask = cal_mask.copy()
             acc_mask[ACB.start:ACB.stop] = False
+            acc_mask[ACM] = False
         nis, down = _kalman_update(s, H, y, R, acc_mask, p[P_chi2_acc])
         # the motion's intensity, estimated from the innovations (covariance matching): the velocity prior's
         # driving noise is scaled by the recent mean NIS per dimension, never below the prior's own

@@ -11,7 +11,7 @@ is the project's one convention (:mod:`initcal.model`)::
 filterpy vocabulary: ``x`` (34, 1) the nominal state ``[rotation vector of q (rad), v, v_c, vec(D), b, ba, psi_ref,
 vec(E)]`` (``ba`` the accelerometer's bias, m/s^2, body frame; ``psi_ref`` the reference field's heading, rad, the
 magnetic declination once a velocity aid has made the world frame true north; ``E`` the accelerometer's scale
-and misalignment error, a consider state, always 0); ``P`` the covariance of the error state
+and misalignment error, row-major, it reads ``(I + E) f + ba``); ``P`` the covariance of the error state
 ``[eps, v, v_c, d, db, dba, dpsi, e]`` at the current sample; ``predict`` (one gyro
 sample), ``update`` (close the open update interval: accelerometer, velocity aid, rest and magnetometer updates),
 ``x_prior``/``P_prior`` (after the last prediction), ``x_post``/``P_post`` (after the last update), ``y``,
@@ -46,13 +46,13 @@ _OUTCOME = {"last_acc_y", "last_acc_nis", "last_mag_y", "last_mag_nis", "last_ve
 
 
 def _nominal(s):
-    """filterpy's ``x`` of a kernel state ``s``: [rotation vector of q, v, v_c, vec(D), b, ba, psi_ref, vec(E) = 0]
-    as (34, 1) (psi_ref the reference field's heading, rad; E, the accelerometer's scale and misalignment error,
-    is a consider state: nominally zero)."""
+    """filterpy's ``x`` of a kernel state ``s``: [rotation vector of q, v, v_c, vec(D), b, ba, psi_ref, vec(E)]
+    as (34, 1) (psi_ref the reference field's heading, rad; E the accelerometer's scale and misalignment error,
+    row-major: it reads ``(I + E) f + ba``)."""
     part = lambda name: s[core.LAYOUT[name][0]:core.LAYOUT[name][0] + core.LAYOUT[name][1]]  # noqa: E731
     ref = part("mag_ref")
     return np.concatenate([qt.to_rotvec(part("q")), part("v"), part("v_c"), part("D"), part("b"), part("ba"),
-                           [math.atan2(ref[1], ref[0])], np.zeros(9)])[:, None]
+                           [math.atan2(ref[1], ref[0])], part("E")])[:, None]
 
 
 def _rails(rails):
@@ -142,6 +142,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self._set_calibration(cal)
         self._P_internal()[core.ACB, core.ACB] = np.eye(3) * self.noise.acc_offset_std ** 2
         self._P_internal()[core.ACM, core.ACM] = np.eye(9) * self.noise.acc_matrix_std ** 2
+        core.set_acc_matrix(self._s)
         self._p = np.zeros(len(core.PARAMS))
         self._fill_params(mag_norm=None)
         self._zero3 = np.zeros(3)
@@ -305,6 +306,13 @@ class GyroCalEKF(ExtendedKalmanFilter):
         return self._view("ba").copy()
 
     @property
+    def acc_matrix(self):
+        """The accelerometer's scale and misalignment error estimate E (3, 3), unitless, body frame: the
+        accelerometer reads ``(I + E) f + acc_bias``.  Its antisymmetric part is not observable (a rotation
+        between the accelerometer's and the gyro's triads) and stays at the start's 0."""
+        return self._view("E").reshape(3, 3).copy()
+
+    @property
     def D(self):
         """Distortion matrix (3, 3), a copy; assigning it keeps inv(D) consistent."""
         return self._view("D").reshape(3, 3).copy()
@@ -336,7 +344,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
 
     @property
     def x(self):
-        """Nominal state (34, 1): rotation vector of q (rad), v, v_c (m/s), vec(D) row-major, b, ba (m/s^2), psi_ref (rad), vec(E) = 0."""
+        """Nominal state (34, 1): rotation vector of q (rad), v, v_c (m/s), vec(D) row-major, b, ba (m/s^2), psi_ref (rad), vec(E)."""
         return _nominal(self._s)
 
     @property

@@ -127,7 +127,7 @@ def test_filterpy_vocabulary_and_saver(flight):
     np.testing.assert_allclose(ekf.x[18:21, 0], ekf.b)
     np.testing.assert_allclose(ekf.x[21:24, 0], ekf.acc_bias)
     assert ekf.x[24, 0] == np.arctan2(ekf.mag_ref[1], ekf.mag_ref[0])  # the reference field's heading
-    np.testing.assert_array_equal(ekf.x[25:, 0], 0.0)  # E: a consider state, nominally zero
+    np.testing.assert_allclose(ekf.x[25:, 0], ekf.acc_matrix.ravel())  # E, the accelerometer's matrix error
     assert saver.calibration[-1].covariance.shape == (12, 12)
     np.testing.assert_allclose(saver.calibration[-1].covariance, ekf.P[9:21, 9:21])
     np.testing.assert_allclose(ekf.attitude_std, np.sqrt(np.diag(ekf.P)[:3]))
