@@ -12,7 +12,8 @@ An EKF only looks backwards; for a recorded log the whole-trajectory MAP estimat
   so linear acceleration is motion and only a tilt error that persists is corrected; its bias ``ba`` (body frame,
   m/s^2, constant over the log) is estimated from the prior N(0, ``acc_offset_std``^2) per axis, as the EKF's
   bias state is (``NoiseConfig.smoother_acc_bias="consider"``: held at 0, its uncertainty carried in the
-  covariance);
+  covariance), and so is its scale/misalignment error E (it reads ``(I + E) f + ba``; prior N(0,
+  ``acc_matrix_std``^2) per entry, constant), as the EKF's state;
 * the magnetometer, by default the heading of each knot window's world-frame mean field (``mag_noise`` per
   sample, ``mag_heading_noise`` density and the tilt's own error projected on the heading; only the rotation
   about the vertical enters, so a disturbed field never tilts the attitude; north is the given field's heading
@@ -140,7 +141,8 @@ class SmootherResult:
     leverage ``p``, scale ``s``), ``chi2_dof`` (all groups), ``cov_scale``, ``outliers`` (motion terms
     down-weighted, magnetometer knots dropped and used), ``rest_intervals``, ``mag_mode``); bias_path: ``"t"``
     (S,) s and ``"b"`` (S, 3) output unit, the piecewise-constant bias segments; acc_bias (3,) m/s^2 and
-    acc_bias_std (3,): the accelerometer's bias (body frame, it reads ``f + acc_bias``) and its 1-sigma.
+    acc_bias_std (3,): the accelerometer's bias (body frame, it reads ``(I + acc_matrix) f + acc_bias``) and
+    its 1-sigma; acc_matrix (3, 3) and acc_matrix_std (3, 3): its scale/misalignment error E and 1-sigma.
     """
 
     calibration: GyroCalibration
@@ -155,6 +157,8 @@ class SmootherResult:
     bias_path: dict[str, np.ndarray] = field(default_factory=dict)
     acc_bias: np.ndarray | None = None
     acc_bias_std: np.ndarray | None = None
+    acc_matrix: np.ndarray | None = None
+    acc_matrix_std: np.ndarray | None = None
 
     @property
     def matrix(self):
@@ -195,14 +199,16 @@ class SolveOptions:
 @dataclass
 class WindowPrior:
     """Prior of a window: the mean ``theta`` (12,) of (D, b at the window's start), the first knot's attitude
-    ``q0`` (None: no attitude prior) and velocity ``v0`` (3,), the accelerometer's bias ``ba`` (3,) m/s^2, and the
-    information ``info`` (21, 21) of (attitude perturbation of q0, v0, theta, ba)."""
+    ``q0`` (None: no attitude prior) and velocity ``v0`` (3,), the accelerometer's bias ``ba`` (3,) m/s^2 and
+    scale/misalignment error ``E`` (9,), and the information ``info`` (30, 30) of (attitude perturbation of q0,
+    v0, theta, ba, E)."""
 
     theta: np.ndarray
     info: np.ndarray
     q0: np.ndarray | None
     v0: np.ndarray
     ba: np.ndarray
+    E: np.ndarray
 
 
 @dataclass
@@ -221,9 +227,10 @@ class WindowInput:
 @dataclass
 class WindowSolution:
     """A solved window: ``theta`` (D, b at its end), ``covariance`` (12, 12), the marginal information
-    ``info`` (21, 21) of (attitude at the last knot, its velocity, theta, ba) for the next window, knot attitudes,
-    velocities and per-sample attitude, the field (field mode), residuals, stats, the bias segments and the
-    accelerometer's bias ``acc_bias`` (3,) m/s^2 with its covariance ``acc_bias_cov`` (3, 3)."""
+    ``info`` (30, 30) of (attitude at the last knot, its velocity, theta, ba, E) for the next window, knot
+    attitudes, velocities and per-sample attitude, the field (field mode), residuals, stats, the bias segments,
+    the accelerometer's bias ``acc_bias`` (3,) m/s^2 and scale/misalignment error ``acc_matrix`` (9,) with their
+    covariance ``acc_cov`` (12, 12)."""
 
     theta: np.ndarray
     covariance: np.ndarray
@@ -237,7 +244,8 @@ class WindowSolution:
     bias_t: np.ndarray
     bias_b: np.ndarray
     acc_bias: np.ndarray
-    acc_bias_cov: np.ndarray
+    acc_matrix: np.ndarray
+    acc_cov: np.ndarray
 
 
 # ----------------------------------------------------------------------------------------------- window pieces
@@ -296,7 +304,7 @@ class _Grid:
 @dataclass
 class _Lin:
     """The linearisation point: knot attitudes, velocities, D (9,), bias segments (S, 3), field (3,), the
-    accelerometer's bias (3,) m/s^2."""
+    accelerometer's bias (3,) m/s^2 and scale/misalignment error vec(E) (9,)."""
 
     qbar: np.ndarray
     v: np.ndarray
@@ -304,6 +312,11 @@ class _Lin:
     b: np.ndarray
     m: np.ndarray
     ba: np.ndarray
+    E: np.ndarray
+
+    def acc(self, acc):
+        """The specific force of the accelerometer's samples (N, 3) at this point: ``inv(I + E) (acc - ba)``."""
+        return np.linalg.solve(np.eye(3) + self.E.reshape(3, 3), (acc - self.ba).T).T
 
 
 @dataclass
@@ -375,9 +388,8 @@ class _Linearised:
     n_acc: np.ndarray
     n_mag: np.ndarray
     mag_white: np.ndarray | None = None  #: heading mode: the white part of each knot's heading noise, rad
-    #: d(whitened accelerometer residual)/d[vec(E), ba] per interval (K-1, 3, 12), or d/d vec(E) (K-1, 3, 9)
-    #: when the bias is estimated: the accelerometer's errors the smoother does not estimate but whose
-    #: uncertainty it carries
+    #: d(whitened accelerometer residual)/d ba per interval (K-1, 3, 3) when the bias is not estimated (the
+    #: ``smoother_acc_bias="consider"`` variant: its uncertainty carried, not estimated); else None
     acc_err: np.ndarray | None = None
 
 
@@ -406,14 +418,16 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
                       w_gyro[:, None]])
     # motion: the accelerometer's velocity increment and the Ornstein-Uhlenbeck velocity prior (the EKF's)
     Rb = qt.to_matrix(lin.qbar)
-    # the accelerometer through the bias at the linearisation point; C_k (GC's last block) carries the step
-    F, JF, n_acc, T, GC = velocity_increments(t, log.acc - lin.ba, pre, knots, step, error_jacobian=True)
+    # the accelerometer through its bias and matrix at the linearisation point; G_k and C_k (GC's blocks) carry
+    # the step
+    acc = lin.acc(log.acc)
+    F, JF, n_acc, T, GC = velocity_increments(t, acc, pre, knots, step, error_jacobian=True)
     phi = np.exp(-T / cfg.vel_tau)
     sig_a = np.sqrt(cfg.acc_noise**2 * T**2 / np.maximum(n_acc, 1) + (cfg.acc_bias * T) ** 2)
     w_acc = np.where(n_acc > 0, 1.0 / sig_a, 0.0)
     w_motion = inl_motion / (cfg.vel_std * np.sqrt(1.0 - phi**2))
     motion = np.hstack([Rb[:-1].reshape(-1, 9), F, JF.reshape(-1, 36), GC[:, :, 9:].reshape(-1, 9),
-                        (cfg.gravity * T)[:, None], w_acc[:, None], phi[:, None], w_motion[:, None]])
+                        GC[:, :, :9].reshape(-1, 27), (cfg.gravity * T)[:, None], w_acc[:, None], phi[:, None], w_motion[:, None]])
     # rest: no rotation (the residual motion rest_rate_std, rad/s, times the gyro's scale in its output unit, as
     # the EKF's zero-rate update) and no velocity (zupt_std 0: no zero-velocity term, as the EKF); a converter's
     # rounding at rest (rest_quant_std) is common to all N rest terms, so each counts it N times: together they
@@ -424,7 +438,7 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
     # a velocity aid (GNSS) at the knot, with the rest's zero velocity by their weights (one residual)
     v_ref = np.zeros((K - 1, 3))
     if getattr(log, "vel", None) is not None:
-        v_aid, has_aid = aid_at_knots(t, qs, log.acc - lin.ba, log.vel, knots, cfg.gravity)
+        v_aid, has_aid = aid_at_knots(t, qs, acc, log.vel, knots, cfg.gravity)
         w_aid = np.where(has_aid, 1.0 / cfg.vel_aid_std, 0.0)
         w_vel = np.sqrt(w_zupt**2 + w_aid**2)
         v_ref = w_aid[:, None] ** 2 * v_aid / np.where(w_vel > 0, w_vel**2, 1.0)[:, None]
@@ -461,14 +475,15 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
             mag_block = np.hstack([Rb.transpose(0, 2, 1).reshape(-1, 9), mbar, w[:, None],
                                    np.full((K, 1), cfg.mag_robust)])
     d0 = np.zeros(3) if prior.q0 is None else -chart_inv(qt.multiply(qt.conjugate(lin.qbar[0]), prior.q0))
-    e0 = np.concatenate([d0, -prior.v0, lin.D - prior.theta[:9], lin.b[0] - prior.theta[9:], lin.ba - prior.ba])
+    e0 = np.concatenate([d0, -prior.v0, lin.D - prior.theta[:9], lin.b[0] - prior.theta[9:], lin.ba - prior.ba,
+                         lin.E - prior.E])
     seg_dt = np.diff(grid.seg_t)
     blocks = dict(gyro=gyro, motion=motion, rest=rest_block, mag=mag_block, prior_e=e0, prior_W=W.T,
                   gauge_u=Rb[0].T @ np.array([0.0, 0.0, 1.0]), gauge_w=gauge_w,
                   robust=[cfg.acc_robust, lam], rw_e=np.diff(lin.b, axis=0),
                   rw_w=1.0 / (cfg.bias_rw * np.sqrt(seg_dt)) if grid.S > 1 else np.zeros(0))
-    # whitened accelerometer residuals' sensitivity to the accelerometer's own errors (consider terms)
-    acc_err = w_acc[:, None, None] * (Rb[:-1] @ (GC if cfg.smoother_acc_bias == "consider" else GC[:, :, :9]))
+    # whitened accelerometer residuals' sensitivity to its bias when that is a consider term
+    acc_err = w_acc[:, None, None] * (Rb[:-1] @ GC[:, :, 9:]) if cfg.smoother_acc_bias == "consider" else None
     return _Linearised(blocks, pre, qs, n_acc, n_mag, white, acc_err)
 
 
@@ -504,7 +519,7 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
         # continue the previous window: rotate the initial trajectory onto its last attitude
         qbar = qt.normalize(qt.multiply(qt.multiply(prior.q0, qt.conjugate(qbar[0])), qbar))
     lin = _Lin(qbar, np.zeros((K, 3)), theta[:9].copy(), np.tile(theta[9:], (grid.S, 1)), np.zeros(3),
-               np.asarray(prior.ba, float).copy())
+               np.asarray(prior.ba, float).copy(), np.asarray(prior.E, float).copy())
     pre0 = preintegrate(t, log.gyro, lin.D.reshape(3, 3), lin.b[grid.seg], grid.knots, grid.step)
     mag = _mag_setup(log, spread(lin.qbar, pre0, grid.knots, t, grid.step), opts, prior.q0 is None)
     if mag.mode == "field":
@@ -543,7 +558,7 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
         fixed = im[:0]
     estimate_ba = cfg.smoother_acc_bias == "estimate"
     if not estimate_ba:
-        fixed = np.r_[fixed, xl.indices("dba").ravel()]
+        fixed = np.r_[fixed, xl.indices("dacc").ravel()[:3]]
 
     stats = {"iterations": 0, "outer": 0, "status": None, "n_knots": K, "bias_segments": grid.S, "ipopt_time": 0.0,
              "mag_used": mag.mode != "off", "mag_mode": mag.mode, "steps": [], "capped": 0}
@@ -569,7 +584,7 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
             v0_std = cfg.vel_std if prior.q0 is None else 1.0 / np.sqrt(max(np.diag(prior.info)[3:6].min(), 1e-12))
             lin.v = initial_velocity(dv, mo["w_acc"][:, 0], mo["phi"][:, 0], mo["w_motion"][:, 0], v0_std)
         p = problem.p.pack(**lz.blocks)
-        x0 = xl.pack(delta=np.zeros((K, 3)), v=lin.v, dD=np.zeros(9), db=np.zeros((grid.S, 3)), dba=np.zeros(3),
+        x0 = xl.pack(delta=np.zeros((K, 3)), v=lin.v, dD=np.zeros(9), db=np.zeros((grid.S, 3)), dacc=np.zeros(12),
                      m=lin.m)
         lbx[fixed] = ubx[fixed] = x0[fixed]
         t0 = time.perf_counter()
@@ -593,10 +608,11 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
         delta = xs["delta"]
         # the calibration's step in units of its prior sigma (unit-free: a deg/s gyro settles like a rad/s one)
         dth = np.concatenate([xs["dD"].ravel() / th_scale[:9], (xs["db"] / th_scale[9:12]).ravel(),
-                              xs["dba"].ravel() / th_scale[12:]])
+                              xs["dacc"].ravel() / th_scale[12:]])
         lin.qbar = qt.normalize(qt.multiply(lin.qbar, chart(delta)))
         lin.v, lin.D, lin.b, lin.m = xs["v"], lin.D + xs["dD"].ravel(), lin.b + xs["db"], xs["m"].ravel()
-        lin.ba = lin.ba + xs["dba"].ravel()
+        lin.ba = lin.ba + xs["dacc"].ravel()[:3]
+        lin.E = lin.E + xs["dacc"].ravel()[3:]
         step_th, step_att = float(np.abs(dth).max()), float(np.abs(delta).max())
         stats["last_step"] = max(step_th, step_att)
         stats["steps"].append((int(st.get("iter_count", 0)), step_th, step_att))
@@ -638,7 +654,7 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
     # at the last linearisation point: x's perturbations are the last (negligible) step
     lz = _linearise(log, grid, lin, mag, cfg, prior, W, gauge_w, rest, inl_o, inl_m, lam)
     p = problem.p.pack(**lz.blocks)
-    x = xl.pack(delta=np.zeros((K, 3)), v=lin.v, dD=np.zeros(9), db=np.zeros((grid.S, 3)), dba=np.zeros(3),
+    x = xl.pack(delta=np.zeros((K, 3)), v=lin.v, dD=np.zeros(9), db=np.zeros((grid.S, 3)), dacc=np.zeros(12),
                 m=lin.m)
     rg, ra, ro, rr, rm = _residuals(problem, x, p, mag.mode)
     w_o = inl_o**2 * (lam * irls_weight(np.sum(ro**2, axis=1), cfg.acc_robust, opts.loss) + 1 - lam)
@@ -646,17 +662,16 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
     if rm is not None:
         used = lz.n_mag > 0
         w_m = used * inl_m * (lam * irls_weight(np.sum(rm**2, axis=1), _mag_col(lz, mag, "c"), opts.loss) + 1 - lam)
-    consider = np.full(9, cfg.acc_matrix_std)
-    if not estimate_ba:
-        consider = np.r_[consider, np.full(3, cfg.acc_offset_std)]
+    consider = None if estimate_ba else np.full(3, cfg.acc_offset_std)
     cov, info, cstats = _covariance(problem, x, p, lz, W, gauge_w, fixed, (rg, ra, ro, rr, rm), rest, grid, mag,
                                     consider, estimate_ba, opts.heading_std if mag.mode == "heading" else 0.0)
     if not estimate_ba:
-        # the bias held where the prior has it: its information goes on unchanged
-        cov = np.pad(cov, ((0, 3), (0, 3)))
-        cov[12:, 12:] = np.linalg.inv(prior.info[18:, 18:])
-        info = np.pad(info, ((0, 3), (0, 3)))
-        info[18:, 18:] = prior.info[18:, 18:]
+        # the bias held where the prior has it: its information goes on unchanged (rows 12:15 of the covariance,
+        # 18:21 of the information)
+        cov = np.insert(np.insert(cov, [12] * 3, 0.0, axis=0), [12] * 3, 0.0, axis=1)
+        cov[12:15, 12:15] = np.linalg.inv(prior.info[18:21, 18:21])
+        info = np.insert(np.insert(info, [18] * 3, 0.0, axis=0), [18] * 3, 0.0, axis=1)
+        info[18:21, 18:21] = prior.info[18:21, 18:21]
     stats.update(cstats)
     stats["rest_intervals"] = int(rest.sum())
     stats["outliers"] = {"motion": int(np.sum(inl_o < 1)), "mag": int(np.sum((inl_m == 0) & (lz.n_mag > 0))),
@@ -665,7 +680,7 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
     res = SmootherResiduals(rg, ra, ro, w_o, rm, w_m)
     return WindowSolution(np.concatenate([lin.D, lin.b[-1]]), cov[:12, :12], info, lin.qbar, lin.v, quat,
                           lin.m.copy() if mag.mode == "field" else None, res, stats, grid.seg_t, lin.b.copy(),
-                          lin.ba.copy(), cov[12:, 12:])
+                          lin.ba.copy(), lin.E.copy(), cov[12:, 12:])
 
 
 def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, residuals, rest, grid: _Grid,
@@ -676,12 +691,12 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
     Each residual group g (gyro, acc, motion, rest, mag, bias_rw) has ``s_g = chi2_g / (m_g - p_g)``, its
     chi-square per degree of freedom: ``m_g`` residuals, ``p_g = tr(H^-1 H_g)`` the parameters they determine
     (estimated with Rademacher probes).  Where ``s_g > 1`` the noise of that group was understated and the
-    covariance of the estimate is the sandwich ``H^-1 (sum_g s_g H_g + H_prior) H^-1``.  ``consider_std`` (9,):
-    1-sigma of the accelerometer's scale/misalignment error vec(E), which the smoother does not estimate; its
-    effect on the estimate is added, and of the bias too (12,) when it is not estimated (``estimate_ba`` False:
-    the bias is among the ``fixed`` variables).  ``heading_std`` (rad): 1-sigma of the reference field's heading
-    (the heading residuals move by minus their weight per rad of it), considered the same way.  Returns (cov of (D, b[, ba]) 15x15 or 12x12, info of (last
-    attitude, last velocity, D, b[, ba]) 21x21 or 18x18, stats)."""
+    covariance of the estimate is the sandwich ``H^-1 (sum_g s_g H_g + H_prior) H^-1``.  ``consider_std`` (3,):
+    1-sigma of the accelerometer's bias when it is not estimated (``estimate_ba`` False: it is among the ``fixed``
+    variables); its effect on the estimate is added.  ``heading_std`` (rad): 1-sigma of the reference field's
+    heading (the heading residuals move by minus their weight per rad of it), considered the same way.  Returns
+    (cov of (D, b[, ba], E) 24x24 or 21x21, info of (last attitude, last velocity, D, b[, ba], E) 30x30 or 27x27,
+    stats)."""
     n = problem.x.size
     S = grid.S
     blocks = problem.blocks
@@ -716,7 +731,7 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
     # attitude and velocity: the rest (attitude and velocity at the knots) is banded and factorises cheaply
     xl = problem.x
     wide = np.r_[xl.indices("delta")[-1], xl.indices("v")[-1], xl.indices("dD").ravel(), xl.indices("db").ravel(),
-                 xl.indices("dba").ravel() if estimate_ba else np.zeros(0, int),
+                 xl.indices("dacc").ravel()[0 if estimate_ba else 3:],
                  np.setdiff1d(xl.indices("m").ravel(), fixed)]
     keep = np.ones(n, bool)
     keep[wide] = False
@@ -757,14 +772,14 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
         groups[name] = {"chi2": round(s_sum, 3), "m": m_g, "p": round(lev, 1), "s": round(s_g, 3)}
         if s_g > 1.0:
             cov_w += (s_g - 1.0) * (X.T @ (Ho @ X))
-    # last attitude, last velocity, D, the last segment's b, the accelerometer's bias
-    sel = np.r_[0:15, 15 + 3 * (S - 1): 15 + 3 * S, 15 + 3 * S: (18 if estimate_ba else 15) + 3 * S]
+    # last attitude, last velocity, D, the last segment's b, the accelerometer's bias and matrix
+    sel = np.r_[0:15, 15 + 3 * (S - 1): 15 + 3 * S, 15 + 3 * S: (27 if estimate_ba else 24) + 3 * S]
     C = cov_w[np.ix_(sel, sel)]
     C = 0.5 * (C + C.T)
     reported = C[6:, 6:].copy()
     if consider_std is not None and "acc" in Jg:
-        # the accelerometer's scale/misalignment error is not estimated but uncertain (Schmidt, as the EKF's
-        # consider state): the estimate moves by -H^-1 J^T dr/dc per unit of it, and the reported covariance
+        # the accelerometer's bias, not estimated but uncertain (Schmidt): the estimate moves by -H^-1 J^T dr/dc
+        # per unit of it, and the reported covariance
         # gains that times its variance (not the information handed to the next window, which would count the
         # same error once per window).  The rows of acc_err are those of Jg["acc"]: one block of 3 per knot
         # interval
@@ -919,9 +934,10 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
     info = np.zeros((N_PRIOR, N_PRIOR))
     info[3:6, 3:6] = np.eye(3) / cfg.vel_std**2  # the velocity prior's stationary distribution
     info[6:18, 6:18] = np.linalg.inv(cov)
-    # the accelerometer's bias (constant over the log): the EKF's prior; 0 holds it (nearly) fixed
-    info[18:, 18:] = np.eye(3) / max(cfg.acc_offset_std, 1e-6) ** 2
-    prior = WindowPrior(theta, info, None, np.zeros(3), np.zeros(3))
+    # the accelerometer's bias and matrix (constant over the log): the EKF's priors; 0 holds them (nearly) fixed
+    info[18:21, 18:21] = np.eye(3) / max(cfg.acc_offset_std, 1e-6) ** 2
+    info[21:, 21:] = np.eye(9) / max(cfg.acc_matrix_std, 1e-6) ** 2
+    prior = WindowPrior(theta, info, None, np.zeros(3), np.zeros(3), np.zeros(9))
     quat = np.empty((n, 4))
     knot_t, knot_q, knot_v, windows, parts, bias_t, bias_b = [], [], [], [], [], [], []
     sol = None
@@ -950,7 +966,8 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
             q_init = initial_attitude(sub_log, pre0.dq, knots, init_tau, opts.field_ned if mag_mode != "off" else None)
         sol = _solve_window(WindowInput(sub_log, knots, step, q_init, theta_lin, prior), opts)
         cov = sol.covariance
-        prior = WindowPrior(sol.theta, sol.info, sol.knot_quat[-1], sol.knot_velocity[-1], sol.acc_bias)
+        prior = WindowPrior(sol.theta, sol.info, sol.knot_quat[-1], sol.knot_velocity[-1], sol.acc_bias,
+                            sol.acc_matrix)
         sol.stats["samples"] = (int(lo), int(hi))
         windows.append(sol.stats)
         quat[lo:hi] = sol.quat
@@ -985,4 +1002,5 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
     return SmootherResult(cal, log.t.copy(), quat, np.concatenate(knot_t), np.concatenate(knot_q),
                           np.concatenate(knot_v), sol.field_ned, residuals, stats,
                           {"t": np.concatenate(bias_t), "b": np.concatenate(bias_b)}, sol.acc_bias.copy(),
-                          np.sqrt(np.diag(sol.acc_bias_cov)))
+                          np.sqrt(np.diag(sol.acc_cov)[:3]), sol.acc_matrix.reshape(3, 3).copy(),
+                          np.sqrt(np.diag(sol.acc_cov)[3:]).reshape(3, 3))

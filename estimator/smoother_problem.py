@@ -6,7 +6,9 @@ One window of ``K`` knots and ``S`` bias segments.  Decision vector (:func:`deci
     v     (K x 3)  world-frame (NED) velocity at each knot, m/s
     dD    (9)      change of D (row-major) from its linearisation point
     db    (S x 3)  change of each bias segment from its linearisation point, output unit
-    dba   (3)      change of the accelerometer's bias from its linearisation point, m/s^2, body frame (the EKF's
+    dacc  (12)     change of the accelerometer's bias (3, m/s^2, body frame) and of its scale/misalignment error
+                   vec(E) (9, row-major; it reads ``(I + E) f + ba``) from their linearisation point (the EKF's
+                   states); the bias, m/s^2, body frame (the EKF's
                    bias state: the accelerometer reads ``f + ba``)
     m     (3)      the Earth field in NED (field mode; otherwise fixed by its bounds)
 
@@ -16,8 +18,9 @@ Terms (each a CasADi ``Function`` of its local variables, mapped over the knots)
   with ``dQ_k(theta) = dQ_k ⊗ E(J_k dtheta)`` (the preintegration and its Jacobian): the rotation error in the
   gyro's output unit, where its noise is white (``w_g = 1 / (gyro_noise sqrt(T_k))``; D the variable, so the
   likelihood of the raw samples is exact, not shrunk by a larger D);
-* motion, per interval ``(delta_k, v_k, v_{k+1}, dD, db_seg(k), dba)``: the accelerometer's velocity increment
-  ``w_a (v_{k+1} - v_k - R(q_k) F_k(theta, ba) - g_ned T_k)``, ``F_k(theta, ba) = F_k + JF_k dtheta - C_k dba``
+* motion, per interval ``(delta_k, v_k, v_{k+1}, dD, db_seg(k), dacc)``: the accelerometer's velocity increment
+  ``w_a (v_{k+1} - v_k - R(q_k) F_k(theta, ba, E) - g_ned T_k)``,
+  ``F_k(theta, ba, E) = F_k + JF_k dtheta - C_k dba - G_k dE`` (``G_k[i, 3j + l] = int R(sub)_ij f_l dt``)
   (``C_k = int R(sub) dt``, the interval's rotation-weighted time), and the
   Ornstein-Uhlenbeck prior of the EKF
   ``w_o (v_{k+1} - phi_k v_k)``, the latter under the robust loss;
@@ -28,7 +31,7 @@ Terms (each a CasADi ``Function`` of its local variables, mapped over the knots)
 * magnetometer, per knot: heading ``w_m (y_k + e_3^T Rbar_k delta_k)`` (``y_k`` the wrapped heading error of
   the window's world-frame mean field; only the rotation about the vertical enters, so the field never tilts
   the attitude) or the 3-D field ``w_m (mbar_k - R(q_k)^T m)``, under the robust loss;
-* prior on ``(delta_0, v_0, dD, db_0, dba)``, a heading gauge on ``delta_0`` and the bias random walk (linear).
+* prior on ``(delta_0, v_0, dD, db_0, dacc)``, a heading gauge on ``delta_0`` and the bias random walk (linear).
 
 Robust loss ``lam rho(s) + (1 - lam) s`` of a squared whitened norm ``s``: ``lam = 1`` the robust pass,
 ``lam = 0`` plain least squares (the refit), ``rho`` Cauchy ``c^2 log(1 + s/c^2)`` or pseudo-Huber.
@@ -109,10 +112,10 @@ def columns(*fields):
 
 #: gyro term: A = qbar_k^* qbar_{k+1}, B = dQ_k^*, J (3x12 row-major), D at the linearisation point (row-major), w_g
 GYRO_COLS, N_GYRO = columns(("A", 4), ("B", 4), ("J", 36), ("D", 9), ("w", 1))
-#: motion term: Rbar_k (row-major), F_k (body), JF_k (3x12 row-major), C_k (row-major), g T_k, w_acc, phi_k,
-#: w_motion
-MOTION_COLS, N_MOTION = columns(("R", 9), ("F", 3), ("JF", 36), ("C", 9), ("gT", 1), ("w_acc", 1), ("phi", 1),
-                                ("w_motion", 1))
+#: motion term: Rbar_k (row-major), F_k (body), JF_k (3x12 row-major), C_k (row-major), G_k (3x9 row-major), g T_k,
+#: w_acc, phi_k, w_motion
+MOTION_COLS, N_MOTION = columns(("R", 9), ("F", 3), ("JF", 36), ("C", 9), ("G", 27), ("gT", 1), ("w_acc", 1),
+                                ("phi", 1), ("w_motion", 1))
 #: rest and velocity term: A = qbar_k^* qbar_{k+1}, D at the linearisation point (row-major), w_rot (1 / output
 #: unit), w_vel (s/m) and v_ref (m/s, NED): the knot's measured velocity (a rest's zero, a velocity aid's)
 REST_COLS, N_REST = columns(("A", 4), ("D", 9), ("w_rot", 1), ("w_vel", 1), ("v_ref", 3))
@@ -120,11 +123,11 @@ REST_COLS, N_REST = columns(("A", 4), ("D", 9), ("w_rot", 1), ("w_vel", 1), ("v_
 #: both: the robust loss's scale c (whitened units)
 MAG_COLS = {"heading": columns(("row", 3), ("y", 1), ("w", 1), ("c", 1)),
             "field": columns(("Rt", 9), ("mbar", 3), ("w", 1), ("c", 1))}
-N_PRIOR = 21  #: prior block: delta_0 (3), v_0 (3), dD (9), db_0 (3), dba (3)
+N_PRIOR = 30  #: prior block: delta_0 (3), v_0 (3), dD (9), db_0 (3), dacc (12: ba, vec(E))
 
 
 def decision_layout(K, S):
-    return Layout([("delta", K, 3), ("v", K, 3), ("dD", 1, 9), ("db", S, 3), ("dba", 1, 3), ("m", 1, 3)])
+    return Layout([("delta", K, 3), ("v", K, 3), ("dD", 1, 9), ("db", S, 3), ("dacc", 1, 12), ("m", 1, 3)])
 
 
 def parameter_layout(K, S, mag_mode):
@@ -218,21 +221,22 @@ def _gyro_term():
 
 
 def _motion_term(loss):
-    d0, v0, v1, dth, dba, pa, rob = (ca.SX.sym("d0", 3), ca.SX.sym("v0", 3), ca.SX.sym("v1", 3),
-                                     ca.SX.sym("dth", 12), ca.SX.sym("dba", 3), ca.SX.sym("pa", N_MOTION),
+    d0, v0, v1, dth, dacc, pa, rob = (ca.SX.sym("d0", 3), ca.SX.sym("v0", 3), ca.SX.sym("v1", 3),
+                                      ca.SX.sym("dth", 12), ca.SX.sym("dacc", 12), ca.SX.sym("pa", N_MOTION),
                                      ca.SX.sym("rob", 2))
     c = MOTION_COLS
     R = ca.reshape(pa[c["R"]], 3, 3).T
     JF = ca.reshape(pa[c["JF"]], 12, 3).T
     C = ca.reshape(pa[c["C"]], 3, 3).T
-    dv = R @ _rot(_chart(d0), pa[c["F"]] + JF @ dth - C @ dba) + ca.vertcat(0, 0, pa[c["gT"]])
+    GE = ca.reshape(pa[c["G"]], 9, 3).T
+    dv = R @ _rot(_chart(d0), pa[c["F"]] + JF @ dth - C @ dacc[:3] - GE @ dacc[3:]) + ca.vertcat(0, 0, pa[c["gT"]])
     ra = pa[c["w_acc"]] * (v1 - v0 - dv)
     ro = pa[c["w_motion"]] * (v1 - pa[c["phi"]] * v0)
     so = ca.sumsqr(ro)
     cost = 0.5 * (ca.sumsqr(ra) + _loss(so, rob[0], rob[1], loss))
-    z = ca.vertcat(d0, v0, v1, dth, dba)
+    z = ca.vertcat(d0, v0, v1, dth, dacc)
     Ja, Jo = ca.jacobian(ra, z), ca.jacobian(ro, z)
-    args = [d0, v0, v1, dth, dba, pa, rob]
+    args = [d0, v0, v1, dth, dacc, pa, rob]
     jac = ca.Function("motion_jac", args, [ca.densify(Ja), ca.densify(ca.sqrt(_dloss(so, rob[0], rob[1], loss)) * Jo)])
     return Term(ca.Function("motion_res", args, [ra, ro]), ca.Function("motion_hess", args, [_hess(cost, z)]), jac)
 
@@ -275,12 +279,12 @@ def local_blocks(K, S, seg, mag_mode):
     """Global indices of each term's local variables: name -> (terms, local size) int array.  The order of the
     names is the order of the stacked local Hessians in the exact Hessian."""
     xl = decision_layout(K, S)
-    dl, vl, iD, ib, ia, im = (xl.indices(k) for k in ("delta", "v", "dD", "db", "dba", "m"))
+    dl, vl, iD, ib, ia, im = (xl.indices(k) for k in ("delta", "v", "dD", "db", "dacc", "m"))
     iD, ia = iD.ravel(), ia.ravel()
     blocks = {
         "gyro": np.hstack([dl[:-1], dl[1:], np.broadcast_to(iD, (K - 1, 9)), ib[seg]]),
         "motion": np.hstack([dl[:-1], vl[:-1], vl[1:], np.broadcast_to(iD, (K - 1, 9)), ib[seg],
-                             np.broadcast_to(ia, (K - 1, 3))]),
+                             np.broadcast_to(ia, (K - 1, 12))]),
         "rest": np.hstack([dl[:-1], dl[1:], vl[1:], np.broadcast_to(iD, (K - 1, 9))]),
     }
     if mag_mode == "heading":
@@ -377,12 +381,12 @@ def build(K, seg, mag_mode, loss, max_iter, tol) -> Problem:
     xl, pl = decision_layout(K, S), parameter_layout(K, S, mag_mode)
     X, P = ca.MX.sym("x", xl.size), ca.MX.sym("p", pl.size)
     x, p = xl.symbolic(X), pl.symbolic(P)
-    dl, vl, dD, DB, dba, m = x["delta"], x["v"], x["dD"], x["db"], x["dba"], x["m"]
+    dl, vl, dD, DB, dacc, m = x["delta"], x["v"], x["dD"], x["db"], x["dacc"], x["m"]
     rob = p["robust"]
     dth = ca.vertcat(ca.repmat(dD, 1, K - 1), DB[:, seg.tolist()] if S > 1 else ca.repmat(DB, 1, K - 1))
     gyro, motion, rest = _gyro_term(), _motion_term(loss), _rest_term()
     g_args = (dl[:, :-1], dl[:, 1:], dth, p["gyro"])
-    a_args = (dl[:, :-1], vl[:, :-1], vl[:, 1:], dth, ca.repmat(dba, 1, K - 1), p["motion"], rob)
+    a_args = (dl[:, :-1], vl[:, :-1], vl[:, 1:], dth, ca.repmat(dacc, 1, K - 1), p["motion"], rob)
     r_args = (dl[:, :-1], dl[:, 1:], vl[:, 1:], ca.repmat(dD, 1, K - 1), p["rest"])
     rg = gyro.residual.map(K - 1)(*g_args)
     ra, ro = motion.residual.map(K - 1)(*a_args)
@@ -401,7 +405,7 @@ def build(K, seg, mag_mode, loss, max_iter, tol) -> Problem:
         rm = ca.MX.zeros(1, K)
         jac.append(ca.MX.zeros(1, 3 * K))
     W = p["prior_W"]
-    rp = W @ (p["prior_e"] + ca.vertcat(dl[:, 0], vl[:, 0], dD, DB[:, 0], dba))
+    rp = W @ (p["prior_e"] + ca.vertcat(dl[:, 0], vl[:, 0], dD, DB[:, 0], dacc))
     rgauge = p["gauge_w"] * ca.dot(p["gauge_u"], dl[:, 0])
     f += 0.5 * (ca.sumsqr(rp) + rgauge**2)
     hess += [W.T @ W, p["gauge_w"] ** 2 * (p["gauge_u"] @ p["gauge_u"].T)]

@@ -48,7 +48,7 @@ def _mean_nees(trials):
 def test_hand_held_nees_is_not_overconfident(handheld):
     """The mean NEES of the final (D, b) over the hand-held flights lies below the upper end of the 99 % band
     (the filter does not claim more than it knows) and above DIM / 2 (its covariance is not grossly
-    pessimistic either).  Measured 7.0 over 20 flights with an error-free accelerometer."""
+    pessimistic either).  Measured 7.7 over 20 flights with an error-free accelerometer."""
     lo, hi = nees_band(len(handheld), DIM, 0.99)
     mean = _mean_nees(handheld)
     assert DIM / 2 < mean < hi, (mean, DIM / 2, hi)
@@ -57,7 +57,7 @@ def test_hand_held_nees_is_not_overconfident(handheld):
     assert np.abs(z).max() < 3.5, np.abs(z).max()
 
 
-@pytest.mark.xfail(strict=True, reason="mean NEES 7.0 over 20 hand-held 3-min flights with an error-free "
+@pytest.mark.xfail(strict=True, reason="mean NEES 7.7 over 20 hand-held 3-min flights with an error-free "
                                        "accelerometer: below the 95 % band [9.95, 14.24]: the model carries the "
                                        "accelerometer's errors (bias 0.05 m/s^2, scale 0.3 %), which these flights "
                                        "do not have (pessimistic)")
@@ -83,6 +83,18 @@ def test_hand_held_nees_inside_the_95_band_with_the_sensor_errors_the_model_assu
     its two-sided 95 % band (measured 10.3 over 20 flights, band [9.95, 14.24])."""
     lo, hi = nees_band(len(handheld_real_sensors), DIM, 0.95)
     assert lo < _mean_nees(handheld_real_sensors) < hi, (_mean_nees(handheld_real_sensors), lo, hi)
+
+
+def test_hand_held_nees_inside_the_band_with_an_accelerometer_worse_than_its_prior():
+    """The accelerometer's matrix error E is a state, not a consider term: a simulated accelerometer 0.5 % off in
+    every entry (the model's prior is 0.3 %) still gives a mean NEES of (D, b) inside its 95 % band (measured
+    12.8 over 20 flights; 15.5 over 10-min flights with E considered, outside)."""
+    n = NoiseConfig()
+    sensors = dict(acc_bias=n.acc_offset_std, acc_scale=0.005)
+    trials = [flight_trial(1000 + s, duration=180.0, motion="handheld", sensors=sensors, acc_rms=1.1, vel_tau=0.35)
+              for s in range(N_FLIGHTS)]
+    lo, hi = nees_band(len(trials), DIM, 0.95)
+    assert lo < _mean_nees(trials) < hi, (_mean_nees(trials), lo, hi)
 
 
 def test_no_hand_held_run_ends_with_D_further_from_the_truth(handheld):

@@ -145,7 +145,7 @@ def test_heading_residual_sees_only_the_rotation_about_the_vertical():
 
     def heading_res(world_eps):
         delta = np.einsum("kji,j->ki", R, world_eps)  # body-frame perturbation of a world-frame rotation
-        x = problem.x.pack(delta=delta, v=np.zeros((K, 3)), dD=np.zeros(9), db=np.zeros((1, 3)), dba=np.zeros(3),
+        x = problem.x.pack(delta=delta, v=np.zeros((K, 3)), dD=np.zeros(9), db=np.zeros((1, 3)), dacc=np.zeros(12),
                            m=np.zeros(3))
         return np.asarray(problem.residuals(x, p)[4]).ravel()
 
@@ -204,10 +204,13 @@ def test_covariance_is_scaled_by_the_residuals_when_the_noise_is_understated(sho
 def test_velocity_model_is_what_keeps_hand_acceleration_out(flight):
     """The accelerometer as velocity increments with the EKF's bounded-velocity prior: a model that allows
     almost no velocity (the accelerometer read as gravity alone) learns D several times worse on the same
-    flight, and its residuals say so (its covariance is scaled up by tens)."""
+    flight, and its residuals say so (its covariance is scaled up by tens).  The accelerometer's matrix error is
+    held at its true 0 in the wrong model (this flight's accelerometer is exact): estimated, it takes up part of
+    the hand's acceleration that model cannot place, a systematic error no residual scaling sees (NEES 108)."""
     log, truth, res = flight
     assert np.abs((res.calibration.vector - truth.vector) / res.calibration.std).max() < 3.5
-    tight = smooth(log, PRIOR, NoiseConfig(vel_std=1e-3, robust_loss="none"), mag_field_ned=FIELD_NED)
+    tight = smooth(log, PRIOR, NoiseConfig(vel_std=1e-3, robust_loss="none", acc_matrix_std=1e-9),
+                   mag_field_ned=FIELD_NED)
     assert tight.calibration.errors(truth)["e_D"] > 3 * res.calibration.errors(truth)["e_D"]
     assert _rmse_deg(tight.quat, log.truth["quat"]) > 2 * _rmse_deg(res.quat, log.truth["quat"])
     assert tight.stats["windows"][0]["chi2"]["acc"]["s"] > 10
