@@ -43,12 +43,15 @@ class NoiseConfig:
         the accelerometer.  2 (motion with twice the prior's driving noise) was chosen on BROAD's 16, 18, 02,
         07, 15, 09 among 2 and 5 (without the EKF's zero-velocity update; with it held, no trial of the 22 was
         worse, 18 -0.27 deg, 15 -0.12);
-    acc_matrix_std: 1-sigma of each entry of the accelerometer's scale and misalignment error E (it reads
-        (I + E) f), unitless: considered, not estimated (gravity is D's reference, so D is no better than the
-        accelerometer's calibration; the covariance of D includes it).  0.003 (a factory-calibrated part's
-        residual) was chosen on BROAD's tuning trials among 0.002, 0.003, 0.005 (0.005 cost 0.2 deg on their
-        mean, in heading); a simulated accelerometer 0.5 % off in every entry then gives a D NEES inside its
-        band, one 0.3 % off a conservative one;
+    acc_matrix_std: 1-sigma at the start of each entry of the accelerometer's scale and misalignment error E (it
+        reads (I + E) f + ba), unitless.  E is a state of the EKF and the smoother (constant; the EKF holds it
+        with the bias in motion beyond ``acc_offset_hold``): gravity is D's reference, so an accelerometer error
+        the model does not hold goes into D with a covariance that does not know it.  Its symmetric part is
+        learnt as gravity turns in the body; its antisymmetric part, a rotation between the two triads, is not
+        observable and keeps this prior, which D's skew part shares.  0.003 (a factory-calibrated part's
+        residual) was chosen on BROAD's tuning trials among 0.002, 0.003, 0.005 when E was a consider term;
+        estimated with it, BROAD's tuning trials' EKF mean is the same (1.47 deg; 0.005: 1.54); a simulated
+        hand-held accelerometer 0.5 % off in every entry gives a D NEES inside its band (3-min flights 12.8);
     smoother_acc_bias: how the batch smoother treats the accelerometer's bias: "estimate" (a constant of the log,
         prior N(0, acc_offset_std^2), as the EKF's state) or "consider" (held at 0, its uncertainty carried in the
         covariance).  Estimated, on BROAD the smoother's mean total RMSE went from 1.62 to 1.48 deg (trials 10 and

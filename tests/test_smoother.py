@@ -436,8 +436,9 @@ def test_broad_cuts_converge_and_beat_the_ekf(name, bound):
     started as `gyrocal refine --smoother` starts it: converged, attitude within ``bound`` deg of the optical
     truth and no worse than the EKF's, and D (a factory-calibrated gyro) within 2 % of I and within its
     covariance of I (3 sigma, plus the factory's 0.5 %: the truth is not exactly I).  The covariance carries the
-    accelerometer's errors: on the fast-translation cut the sigma of D_xz is 0.49 % with its bias estimated
-    (1.98 % with the bias a consider term, 0.34 % with neither)."""
+    accelerometer's errors: on the fast-translation cut the sigma of D_xz is 0.45 % with its bias and matrix
+    error estimated (0.49 % with the matrix a consider term, 1.98 % with the bias one too, 0.34 % with
+    neither)."""
     from estimator import GyroCalEKF
 
     log, start, noise, truth, movement = _broad(name)
