@@ -59,6 +59,12 @@ class NoiseConfig:
         flights (thrust along body z, so the accelerometer's errors on that axis act as one constant bias that,
         considered, went into D), 10 of 19 flights ending with D further from the truth became none.  Chosen
         looking at all 11 BROAD trials (15 showed the need for the smoother's ``motion_tau`` widening);
+    smoother_acc_matrix: the same for the accelerometer's matrix error E: "estimate" (the EKF's state, prior
+        ``acc_matrix_std``) or "consider" (held at 0, its uncertainty carried).  Estimated, on simulated hand-held
+        flights with an accelerometer 0.5 % off the smoother's NEES went 21.4 -> 14.6 and its D error ratio
+        4.1x -> 5.3x; on BROAD its mean went 1.25 -> 1.42 deg (its E takes 0.7-1.2 % on the fast translations,
+        where the EKF's, held in vigorous motion, stays at 0.1-0.3 %): "consider" is the better choice for a
+        factory-calibrated accelerometer in vigorous hand-held motion;
     vel_std: stationary std of each world-frame velocity component, m/s (the Ornstein-Uhlenbeck prior that
         ties the tilt to gravity: linear acceleration is the derivative of a velocity this large);
     vel_tau: correlation time of the velocity, s;
@@ -139,6 +145,7 @@ class NoiseConfig:
     mag_robust: float = 3.0
     robust_refit: bool = True
     smoother_acc_bias: str = "estimate"
+    smoother_acc_matrix: str = "estimate"
 
     @classmethod
     def handheld(cls, **changes):

@@ -483,7 +483,8 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
                   robust=[cfg.acc_robust, lam], rw_e=np.diff(lin.b, axis=0),
                   rw_w=1.0 / (cfg.bias_rw * np.sqrt(seg_dt)) if grid.S > 1 else np.zeros(0))
     # whitened accelerometer residuals' sensitivity to its bias when that is a consider term
-    acc_err = w_acc[:, None, None] * (Rb[:-1] @ GC[:, :, 9:]) if cfg.smoother_acc_bias == "consider" else None
+    held = np.r_[np.full(3, cfg.smoother_acc_bias == "consider"), np.full(9, cfg.smoother_acc_matrix == "consider")]
+    acc_err = w_acc[:, None, None] * (Rb[:-1] @ GC[:, :, np.r_[9:12, 0:9]][:, :, held]) if held.any() else None
     return _Linearised(blocks, pre, qs, n_acc, n_mag, white, acc_err)
 
 
@@ -508,8 +509,9 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
         raise ValueError(f"unknown robust loss {cfg.robust_loss!r}; use 'cauchy', 'huber' or 'none'")
     if opts.mag_mode not in MAG_MODES:
         raise ValueError(f"mag_mode must be one of {', '.join(MAG_MODES)}, not {opts.mag_mode!r}")
-    if cfg.smoother_acc_bias not in ("estimate", "consider"):
-        raise ValueError(f"unknown smoother_acc_bias {cfg.smoother_acc_bias!r}; use 'estimate' or 'consider'")
+    for name in ("smoother_acc_bias", "smoother_acc_matrix"):
+        if getattr(cfg, name) not in ("estimate", "consider"):
+            raise ValueError(f"unknown {name} {getattr(cfg, name)!r}; use 'estimate' or 'consider'")
     grid = _Grid.of(t, win.knots, win.step, cfg.bias_rw, opts.bias_segment, cfg.gap_ang_acc, gyro=log.gyro,
                     rails=opts.ekf.gyro_rails, sat_excess=cfg.sat_excess)
     prior = win.prior
@@ -556,9 +558,9 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
         fixed = im[1:2]
     else:
         fixed = im[:0]
-    estimate_ba = cfg.smoother_acc_bias == "estimate"
-    if not estimate_ba:
-        fixed = np.r_[fixed, xl.indices("dacc").ravel()[:3]]
+    # the accelerometer's bias and matrix error: estimated, or held at the prior's mean (consider terms)
+    est_acc = np.r_[np.full(3, cfg.smoother_acc_bias == "estimate"), np.full(9, cfg.smoother_acc_matrix == "estimate")]
+    fixed = np.r_[fixed, xl.indices("dacc").ravel()[~est_acc]]
 
     stats = {"iterations": 0, "outer": 0, "status": None, "n_knots": K, "bias_segments": grid.S, "ipopt_time": 0.0,
              "mag_used": mag.mode != "off", "mag_mode": mag.mode, "steps": [], "capped": 0}
@@ -662,16 +664,16 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
     if rm is not None:
         used = lz.n_mag > 0
         w_m = used * inl_m * (lam * irls_weight(np.sum(rm**2, axis=1), _mag_col(lz, mag, "c"), opts.loss) + 1 - lam)
-    consider = None if estimate_ba else np.full(3, cfg.acc_offset_std)
+    acc_std = np.r_[np.full(3, cfg.acc_offset_std), np.full(9, cfg.acc_matrix_std)]
     cov, info, cstats = _covariance(problem, x, p, lz, W, gauge_w, fixed, (rg, ra, ro, rr, rm), rest, grid, mag,
-                                    consider, estimate_ba, opts.heading_std if mag.mode == "heading" else 0.0)
-    if not estimate_ba:
-        # the bias held where the prior has it: its information goes on unchanged (rows 12:15 of the covariance,
-        # 18:21 of the information)
-        cov = np.insert(np.insert(cov, [12] * 3, 0.0, axis=0), [12] * 3, 0.0, axis=1)
-        cov[12:15, 12:15] = np.linalg.inv(prior.info[18:21, 18:21])
-        info = np.insert(np.insert(info, [18] * 3, 0.0, axis=0), [18] * 3, 0.0, axis=1)
-        info[18:21, 18:21] = prior.info[18:21, 18:21]
+                                    acc_std[~est_acc], est_acc, opts.heading_std if mag.mode == "heading" else 0.0)
+    for i in np.flatnonzero(~est_acc):
+        # a held entry stays where the prior has it: its information goes on unchanged (row 12 + i of the
+        # covariance, 18 + i of the information)
+        cov = np.insert(np.insert(cov, 12 + i, 0.0, axis=0), 12 + i, 0.0, axis=1)
+        cov[12 + i, 12 + i] = 1.0 / prior.info[18 + i, 18 + i]
+        info = np.insert(np.insert(info, 18 + i, 0.0, axis=0), 18 + i, 0.0, axis=1)
+        info[18 + i, 18 + i] = prior.info[18 + i, 18 + i]
     stats.update(cstats)
     stats["rest_intervals"] = int(rest.sum())
     stats["outliers"] = {"motion": int(np.sum(inl_o < 1)), "mag": int(np.sum((inl_m == 0) & (lz.n_mag > 0))),
@@ -684,19 +686,19 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
 
 
 def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, residuals, rest, grid: _Grid,
-                mag: _Mag, consider_std=None, estimate_ba=True, heading_std=0.0):
+                mag: _Mag, consider_std=None, est_acc=None, heading_std=0.0):
     """Marginal covariance of (D, b at the end, the accelerometer's bias) and information of (last attitude, last
     velocity, D, b, ba) for the next window, from the Gauss-Newton Hessian at the optimum (module docstring).
 
     Each residual group g (gyro, acc, motion, rest, mag, bias_rw) has ``s_g = chi2_g / (m_g - p_g)``, its
     chi-square per degree of freedom: ``m_g`` residuals, ``p_g = tr(H^-1 H_g)`` the parameters they determine
     (estimated with Rademacher probes).  Where ``s_g > 1`` the noise of that group was understated and the
-    covariance of the estimate is the sandwich ``H^-1 (sum_g s_g H_g + H_prior) H^-1``.  ``consider_std`` (3,):
-    1-sigma of the accelerometer's bias when it is not estimated (``estimate_ba`` False: it is among the ``fixed``
-    variables); its effect on the estimate is added.  ``heading_std`` (rad): 1-sigma of the reference field's
-    heading (the heading residuals move by minus their weight per rad of it), considered the same way.  Returns
-    (cov of (D, b[, ba], E) 24x24 or 21x21, info of (last attitude, last velocity, D, b[, ba], E) 30x30 or 27x27,
-    stats)."""
+    covariance of the estimate is the sandwich ``H^-1 (sum_g s_g H_g + H_prior) H^-1``.  ``est_acc`` (12,) bool:
+    which of the accelerometer's (ba, vec(E)) are estimated (the others are among the ``fixed`` variables);
+    ``consider_std``: the 1-sigma of the others, whose effect on the estimate is added.  ``heading_std`` (rad):
+    1-sigma of the reference field's heading (the heading residuals move by minus their weight per rad of it),
+    considered the same way.  Returns (cov of (D, b, the estimated accelerometer entries), info of (last attitude,
+    last velocity, the same), stats)."""
     n = problem.x.size
     S = grid.S
     blocks = problem.blocks
@@ -731,7 +733,7 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
     # attitude and velocity: the rest (attitude and velocity at the knots) is banded and factorises cheaply
     xl = problem.x
     wide = np.r_[xl.indices("delta")[-1], xl.indices("v")[-1], xl.indices("dD").ravel(), xl.indices("db").ravel(),
-                 xl.indices("dacc").ravel()[0 if estimate_ba else 3:],
+                 xl.indices("dacc").ravel()[est_acc],
                  np.setdiff1d(xl.indices("m").ravel(), fixed)]
     keep = np.ones(n, bool)
     keep[wide] = False
@@ -773,12 +775,12 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
         if s_g > 1.0:
             cov_w += (s_g - 1.0) * (X.T @ (Ho @ X))
     # last attitude, last velocity, D, the last segment's b, the accelerometer's bias and matrix
-    sel = np.r_[0:15, 15 + 3 * (S - 1): 15 + 3 * S, 15 + 3 * S: (27 if estimate_ba else 24) + 3 * S]
+    sel = np.r_[0:15, 15 + 3 * (S - 1): 15 + 3 * S, 15 + 3 * S: 15 + 3 * S + int(np.sum(est_acc))]
     C = cov_w[np.ix_(sel, sel)]
     C = 0.5 * (C + C.T)
     reported = C[6:, 6:].copy()
-    if consider_std is not None and "acc" in Jg:
-        # the accelerometer's bias, not estimated but uncertain (Schmidt): the estimate moves by -H^-1 J^T dr/dc
+    if consider_std is not None and len(consider_std) and "acc" in Jg:
+        # the accelerometer's held entries, not estimated but uncertain (Schmidt): the estimate moves by -H^-1 J^T dr/dc
         # per unit of it, and the reported covariance
         # gains that times its variance (not the information handed to the next window, which would count the
         # same error once per window).  The rows of acc_err are those of Jg["acc"]: one block of 3 per knot

@@ -454,6 +454,24 @@ def test_broad_cuts_converge_and_beat_the_ekf(name, bound):
     assert np.all(err <= 3 * res.calibration.std[:9] + 0.005), (err, res.calibration.std[:9])
 
 
+def test_accelerometer_matrix_estimated_or_considered(short):
+    """The accelerometer's matrix error E is estimated by default (the EKF's state): no entry ends less certain
+    than its prior, and the diagonal entry gravity shows most (50 s of hand-held motion: z, 0.19 % from 0.3 %)
+    clearly more certain; with ``smoother_acc_matrix="consider"`` it is
+    held at 0 with its prior sigma, and D's covariance carries its effect (no entry more certain than when E
+    is estimated from the same data by more than the consider term allows: here, not less certain)."""
+    log, truth, res = short
+    prior = NoiseConfig().acc_matrix_std
+    assert res.acc_matrix.shape == (3, 3) and res.acc_matrix_std.shape == (3, 3)
+    assert np.all(res.acc_matrix_std <= 1.0001 * prior) and np.diag(res.acc_matrix_std).min() < 0.8 * prior
+    held = smooth(log, PRIOR, NoiseConfig(smoother_acc_matrix="consider"), mag_field_ned=FIELD_NED)
+    np.testing.assert_array_equal(held.acc_matrix, 0.0)
+    np.testing.assert_allclose(held.acc_matrix_std, prior, rtol=1e-9)
+    assert np.all(held.calibration.std[:9] >= 0.999 * res.calibration.std[:9])
+    with pytest.raises(ValueError, match="unknown smoother_acc_matrix 'fit'; use 'estimate' or 'consider'"):
+        smooth(log, PRIOR, NoiseConfig(smoother_acc_matrix="fit"), mag_field_ned=FIELD_NED)
+
+
 def test_multicopter_accelerometer_bias_is_estimated():
     """Issue #11: the smoother estimates the accelerometer's bias (a multicopter's
     specific force is thrust along body z: left out, the bias went into D, and 10 of 20 simulated drone flights
