@@ -313,6 +313,11 @@ class GyroCalEKF(ExtendedKalmanFilter):
         return self._view("E").reshape(3, 3).copy()
 
     @property
+    def acc_matrix_std(self):
+        """1-sigma of each entry of :attr:`acc_matrix` (3, 3), unitless, from the current covariance."""
+        return np.sqrt(np.diag(self.P)[core.ACM]).reshape(3, 3)
+
+    @property
     def D(self):
         """Distortion matrix (3, 3), a copy; assigning it keeps inv(D) consistent."""
         return self._view("D").reshape(3, 3).copy()

@@ -374,6 +374,15 @@ def test_refine_command_with_smoother(tmp_path, capsys, monkeypatch):
     assert sm.diagnostics["acc_bias_mode"] == "estimate"
     assert np.all(np.abs(sm.diagnostics["acc_bias"]) < 3 * np.array(sm.diagnostics["acc_bias_std"]))
     assert max(sm.diagnostics["acc_bias_std"]) <= NoiseConfig().acc_offset_std * (1 + 1e-9)
+    # and of its matrix error (none simulated): within 3 sigma, no wider than its prior; the EKF's is in the
+    # EKF's CAL2.json the same way
+    assert sm.diagnostics["acc_matrix_mode"] == "estimate"
+    E, E_std = np.array(sm.diagnostics["acc_matrix"]), np.array(sm.diagnostics["acc_matrix_std"])
+    assert E.shape == (3, 3) and np.all(np.abs(E) < 3 * E_std)
+    assert E_std.max() <= NoiseConfig().acc_matrix_std * (1 + 1e-9)
+    assert main(args + ["--out", str(tmp_path / "ekf.json")]) == 0
+    ekf = GyroCalibration.load(tmp_path / "ekf.json")
+    assert np.all(np.abs(np.array(ekf.diagnostics["acc_matrix"])) < 3 * np.array(ekf.diagnostics["acc_matrix_std"]))
     assert _nees(sm, truth) < NEES_999
     att = np.loadtxt(tmp_path / "att.csv", delimiter=",", skiprows=1)
     assert att.shape == (len(log), 5)

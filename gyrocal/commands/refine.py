@@ -244,6 +244,9 @@ def run(args):
         # the accelerometer's bias as the filter estimated it, m/s^2, body frame (it reads f + bias)
         "acc_bias": np.asarray(ekf.acc_bias, dtype=float).tolist(),
         "acc_bias_std": np.asarray(res["acc_bias_std"][-1], dtype=float).tolist(),
+        # and its scale/misalignment error E, unitless, row-major (it reads (I + E) f + bias)
+        "acc_matrix": ekf.acc_matrix.tolist(),
+        "acc_matrix_std": ekf.acc_matrix_std.tolist(),
         **mag_lag,
         "vel_aid_updates": counts["vel"],
         "vel_aid_unreferenced": counts["vel_unreferenced"],
@@ -269,7 +272,8 @@ def run(args):
         cal.diagnostics = {**ekf_cal.diagnostics, **cal.diagnostics,
                            "std_ratio_to_start": (cal.std / start_std).tolist(),
                            "acc_bias": sm.acc_bias.tolist(), "acc_bias_std": sm.acc_bias_std.tolist(),
-                           "acc_bias_mode": noise.smoother_acc_bias}
+                           "acc_bias_mode": noise.smoother_acc_bias, "acc_matrix": sm.acc_matrix.tolist(),
+                           "acc_matrix_std": sm.acc_matrix_std.tolist(), "acc_matrix_mode": noise.smoother_acc_matrix}
         shrink = cal.std / start_std
         cal.unit = start.unit
         label = "smoother"
