@@ -394,8 +394,10 @@ class _Linearised:
 
 
 def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: WindowPrior, W, gauge_w, rest,
-               inl_motion, inl_mag, lam) -> _Linearised:
-    """The parameter blocks of every term at the linearisation point ``lin``."""
+               inl_motion, inl_mag, lam, acc_hold=None) -> _Linearised:
+    """The parameter blocks of every term at the linearisation point ``lin``; ``acc_hold`` (K-1,) bool or None:
+    the knot intervals whose accelerometer increments are read through the prior's bias and matrix and do not
+    inform them (vigorous motion, as the EKF holds them beyond ``acc_offset_hold``)."""
     t, knots, step = log.t, grid.knots, grid.step
     K = grid.K
     D = lin.D.reshape(3, 3)
@@ -426,6 +428,10 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
     sig_a = np.sqrt(cfg.acc_noise**2 * T**2 / np.maximum(n_acc, 1) + (cfg.acc_bias * T) ** 2)
     w_acc = np.where(n_acc > 0, 1.0 / sig_a, 0.0)
     w_motion = inl_motion / (cfg.vel_std * np.sqrt(1.0 - phi**2))
+    if acc_hold is not None and acc_hold.any():
+        at = dataclasses.replace(lin, ba=np.asarray(prior.ba, float), E=np.asarray(prior.E, float))
+        F = np.where(acc_hold[:, None], velocity_increments(t, at.acc(log.acc), pre, knots, step)[0], F)
+        GC = np.where(acc_hold[:, None, None], 0.0, GC)
     motion = np.hstack([Rb[:-1].reshape(-1, 9), F, JF.reshape(-1, 36), GC[:, :, 9:].reshape(-1, 9),
                         GC[:, :, :9].reshape(-1, 27), (cfg.gravity * T)[:, None], w_acc[:, None], phi[:, None], w_motion[:, None]])
     # rest: no rotation (the residual motion rest_rate_std, rad/s, times the gyro's scale in its output unit, as
@@ -566,6 +572,7 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
              "mag_used": mag.mode != "off", "mag_mode": mag.mode, "steps": [], "capped": 0}
     lam = 0.0 if cfg.robust_loss == "none" else 1.0
     inl_o, inl_m = np.ones(K - 1), np.ones(K)
+    acc_hold = None
     gate_o = float(chi2.ppf(cfg.chi2_gate, 3))
     gate_m = float(chi2.ppf(cfg.chi2_gate, 1 if mag.mode == "heading" else 3))
     mag_counts = window_mean(log.mag, grid.knots, mag.ok)[1] if mag.mode != "off" else np.zeros(K)
@@ -577,7 +584,7 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
         # component)
         no_mag = mag.mode == "off" or not np.any(inl_m[mag_counts > 0])
         gauge_w = _GAUGE_WEIGHT if no_mag and prior.q0 is None else 0.0
-        lz = _linearise(log, grid, lin, mag, cfg, prior, W, gauge_w, rest, inl_o, inl_m, lam)
+        lz = _linearise(log, grid, lin, mag, cfg, prior, W, gauge_w, rest, inl_o, inl_m, lam, acc_hold)
         if outer == 0:
             # the velocities that fit the initial attitude best (the motion terms are linear in them)
             mo = {k: lz.blocks["motion"][:, sl] for k, sl in MOTION_COLS.items()}
@@ -634,6 +641,13 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
                 n_w = max(1, int(round(cfg.motion_tau / np.median(np.diff(t[grid.knots])))))
                 sm_ = np.convolve(s_o / 3.0, np.ones(n_w) / n_w, mode="same")
                 inl_o = np.minimum(inl_o, 1.0 / np.sqrt(np.clip(sm_, 1.0, 100.0)))
+                if cfg.acc_offset_hold > 0:
+                    # the EKF's hold of the accelerometer's bias and matrix in motion beyond the prior: a swinging
+                    # hand's lever-arm acceleration is a body-frame mean there, one with them; those intervals
+                    # are read through the window's prior values, and the refit learns them from the others
+                    # (from the prior's values again: the robust pass had them take up that motion)
+                    acc_hold = sm_ > cfg.acc_offset_hold
+                    lin.ba, lin.E = np.asarray(prior.ba, float).copy(), np.asarray(prior.E, float).copy()
             if rm is not None:
                 s_m = np.sum(rm**2, axis=1)
                 keep = s_m < gate_m
@@ -654,7 +668,7 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
             raise SmootherNotConverged(f"relinearisation did not settle in {opts.max_outer} iterations "
                                        f"(last step {stats['last_step']:.2e})", stats)
     # at the last linearisation point: x's perturbations are the last (negligible) step
-    lz = _linearise(log, grid, lin, mag, cfg, prior, W, gauge_w, rest, inl_o, inl_m, lam)
+    lz = _linearise(log, grid, lin, mag, cfg, prior, W, gauge_w, rest, inl_o, inl_m, lam, acc_hold)
     p = problem.p.pack(**lz.blocks)
     x = xl.pack(delta=np.zeros((K, 3)), v=lin.v, dD=np.zeros(9), db=np.zeros((grid.S, 3)), dacc=np.zeros(12),
                 m=lin.m)
