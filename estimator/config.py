@@ -42,7 +42,9 @@ class NoiseConfig:
         16, 8.6 on 18, 4.9 on the fast rotations of 30) that, while it lasts, cannot be told from a bias of
         the accelerometer.  2 (motion with twice the prior's driving noise) was chosen on BROAD's 16, 18, 02,
         07, 15, 09 among 2 and 5 (without the EKF's zero-velocity update; with it held, no trial of the 22 was
-        worse, 18 -0.27 deg, 15 -0.12);
+        worse, 18 -0.27 deg, 15 -0.12).  The EKF holds the matrix error E with it; the smoother's refit holds
+        both in the knot intervals whose normalised motion residual (over ``motion_tau``) exceeds this, reading
+        them through the window's prior values;
     acc_matrix_std: 1-sigma at the start of each entry of the accelerometer's scale and misalignment error E (it
         reads (I + E) f + ba), unitless.  E is a state of the EKF and the smoother (constant; the EKF holds it
         with the bias in motion beyond ``acc_offset_hold``): gravity is D's reference, so an accelerometer error
@@ -62,9 +64,9 @@ class NoiseConfig:
     smoother_acc_matrix: the same for the accelerometer's matrix error E: "estimate" (the EKF's state, prior
         ``acc_matrix_std``) or "consider" (held at 0, its uncertainty carried).  Estimated, on simulated hand-held
         flights with an accelerometer 0.5 % off the smoother's NEES went 21.4 -> 14.6 and its D error ratio
-        4.1x -> 5.3x; on BROAD its mean went 1.25 -> 1.42 deg (its E takes 0.7-1.2 % on the fast translations,
-        where the EKF's, held in vigorous motion, stays at 0.1-0.3 %): "consider" is the better choice for a
-        factory-calibrated accelerometer in vigorous hand-held motion;
+        4.1x -> 5.3x; on BROAD its mean went 1.25 -> 1.32 deg (1.42 before the smoother held it, with the bias,
+        in the intervals beyond ``acc_offset_hold`` as the EKF does: its E took 0.7-1.2 % on the fast
+        translations, the EKF's 0.1-0.3 %);
     vel_std: stationary std of each world-frame velocity component, m/s (the Ornstein-Uhlenbeck prior that
         ties the tilt to gravity: linear acceleration is the derivative of a velocity this large);
     vel_tau: correlation time of the velocity, s;
