@@ -388,8 +388,9 @@ class _Linearised:
     n_acc: np.ndarray
     n_mag: np.ndarray
     mag_white: np.ndarray | None = None  #: heading mode: the white part of each knot's heading noise, rad
-    #: d(whitened accelerometer residual)/d ba per interval (K-1, 3, 3) when the bias is not estimated (the
-    #: ``smoother_acc_bias="consider"`` variant: its uncertainty carried, not estimated); else None
+    #: d(whitened accelerometer residual)/d of the accelerometer's held entries of (ba, vec(E)) per interval
+    #: (K-1, 3, n), when some are held (``smoother_acc_bias``/``smoother_acc_matrix`` "consider": their
+    #: uncertainty carried, not estimated); else None
     acc_err: np.ndarray | None = None
 
 
@@ -433,7 +434,8 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
         F = np.where(acc_hold[:, None], velocity_increments(t, at.acc(log.acc), pre, knots, step)[0], F)
         GC = np.where(acc_hold[:, None, None], 0.0, GC)
     motion = np.hstack([Rb[:-1].reshape(-1, 9), F, JF.reshape(-1, 36), GC[:, :, 9:].reshape(-1, 9),
-                        GC[:, :, :9].reshape(-1, 27), (cfg.gravity * T)[:, None], w_acc[:, None], phi[:, None], w_motion[:, None]])
+                        GC[:, :, :9].reshape(-1, 27), (cfg.gravity * T)[:, None], w_acc[:, None], phi[:, None],
+                        w_motion[:, None]])
     # rest: no rotation (the residual motion rest_rate_std, rad/s, times the gyro's scale in its output unit, as
     # the EKF's zero-rate update) and no velocity (zupt_std 0: no zero-velocity term, as the EKF); a converter's
     # rounding at rest (rest_quant_std) is common to all N rest terms, so each counts it N times: together they
@@ -488,7 +490,7 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
                   gauge_u=Rb[0].T @ np.array([0.0, 0.0, 1.0]), gauge_w=gauge_w,
                   robust=[cfg.acc_robust, lam], rw_e=np.diff(lin.b, axis=0),
                   rw_w=1.0 / (cfg.bias_rw * np.sqrt(seg_dt)) if grid.S > 1 else np.zeros(0))
-    # whitened accelerometer residuals' sensitivity to its bias when that is a consider term
+    # whitened accelerometer residuals' sensitivity to its held (consider) entries, in (ba, vec(E)) order
     held = np.r_[np.full(3, cfg.smoother_acc_bias == "consider"), np.full(9, cfg.smoother_acc_matrix == "consider")]
     acc_err = w_acc[:, None, None] * (Rb[:-1] @ GC[:, :, np.r_[9:12, 0:9]][:, :, held]) if held.any() else None
     return _Linearised(blocks, pre, qs, n_acc, n_mag, white, acc_err)
