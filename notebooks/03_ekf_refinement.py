@@ -25,8 +25,9 @@
 #   \delta b = b_{true} - b\ (3),\ \delta b_a\ (3),\ e = \mathrm{vec}(E)\ (9)\,], \qquad
 #   R(q_{true}) = \mathrm{Exp}(\varepsilon)\,R(q),$$
 #
-# with $E$ the accelerometer's scale and misalignment error (it reads $(I + E) f + b_a$), a *consider* state:
-# never updated, its uncertainty carried, because gravity is the reference $D$ is learnt against.
+# with $E$ the accelerometer's scale and misalignment error (it reads $(I + E) f + b_a$), estimated because
+# gravity is the reference $D$ is learnt against (its antisymmetric part, a rotation between the two sensors,
+# is not observable and keeps its prior).
 #
 # **Prediction** with each raw gyro sample $u_k$: $\omega_k = M(u_k - b)$, $M = D^{-1}$,
 # $q_k = q_{k-1}\otimes\exp(\omega_k\,dt)$. Since $d\omega = -M\,dD\,\omega - M\,db - M\,n$, with
@@ -43,7 +44,8 @@
 # **Updates** (every 0.1 s): the accelerometer as the world-frame velocity increment of the interval,
 # $y = \sum_k R_k f_k\,dt_k + g\,T - (v - v_c)$, $H = [[F]_\times, I, -I, 0, 0, C, G]$ over (attitude,
 # velocity, its clone, $D$, $b$, the accelerometer's bias $b_a$, its scale error $E$) with $C = \sum_k R_k\,dt_k$
-# and $G$ the increment's sensitivity to $E$ (a consider column), down-weighted (not dropped) beyond a χ² gate,
+# and $G$ the increment's sensitivity to $E$ ($b_a$ and $E$ held in motion beyond the velocity prior), down-weighted
+# (not dropped) beyond a χ² gate,
 # the velocity prior widened by the innovations' recent spread (vigorous motion); at a detected rest, zero rate ($\bar u = b$; not zero velocity, whose exact zero
 # would turn the velocity error a real manoeuvre leaves into corrections of $D$); the magnetometer for the
 # heading only (a Schmidt "consider" update: the field never tilts the attitude), with a disturbance detector

@@ -38,7 +38,7 @@
 # Rests add zero rate and zero velocity. A robust (Cauchy) loss $\rho$ lets motion the prior does not allow and
 # disturbed fields lose their influence; then a χ²-gated least-squares refit, with the velocity prior widened
 # where the motion is vigorous, as the EKF widens it. The covariance of $\theta$ is that of the refit's
-# optimum (the Gauss–Newton Hessian, marginalised, with the accelerometer's scale error as a consider term).
+# optimum (the Gauss–Newton Hessian, marginalised; the accelerometer's bias and scale error estimated with it).
 # Being a batch solution it is the reference the EKF is compared with.
 
 # %%
