@@ -166,11 +166,11 @@ GUARDS = {
 TARGET_MARGIN = 0.3
 TARGET_D_SIGMA = 3.0
 NOT_MET = {
-    "spikes": "15 s after: 1.47 deg against 0.89: the accelerometer's 30 m/s^2 spikes (the field's alone: 0.59, "
+    "spikes": "15 s after: 1.44 deg against 0.86: the accelerometer's 30 m/s^2 spikes (the field's alone: 0.59, "
               "they are rejected); each widens the velocity prior as vigorous motion would",
-    "gyro_spikes": "15 s after: 17.5 deg (inclination 5.2); D ends 5.0 % off (15.7 sigma of its start)",
-    "stuck_axis": "15 s after: 38 deg (inclination 30): the tilt comes back at about 2 deg/s; D 13.5 % off",
-    "taps": "15 s after: 2.28 deg against 0.86 (inclination 1.01): the one-signed shocks' mean is taken as the "
+    "gyro_spikes": "15 s after: 17.9 deg (inclination 5.5); D ends 4.9 % off (15.5 sigma of its start)",
+    "stuck_axis": "15 s after: 38 deg (inclination 31): the tilt comes back at about 2 deg/s; D 13.7 % off",
+    "taps": "15 s after: 1.90 deg against 0.86 (inclination 0.84): the one-signed shocks' mean is taken as the "
             "accelerometer's bias (0.10 m/s^2 on z; with the zero-velocity update at the rest after, which pins "
             "it, 1.20 deg)",
 }
