@@ -125,7 +125,6 @@ NX = 34  #: size of the error state
 ATT, VEL, VCL, MAT, BIA, ACB, ACM = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 18), slice(18, 21),
                                      slice(21, 24), slice(25, 34))
 DEC = 24  #: the reference field's heading error
-CAL_FIRST, CAL_END = MAT.start, ACB.stop  #: D, b and the accelerometer's bias: what a held update does not change
 N_CONSIDER = NX  #: error states from here on are consider states: never updated (none)
 
 #: name -> size of each field of the state vector ``s``, in order.
@@ -703,6 +702,22 @@ def _rotate_z(x, c, sn):
 
 
 @njit(cache=_CACHE)
+def _hold_accelerometer(mask):
+    """Zero the gain rows of the accelerometer's bias and matrix error in an update's ``mask``."""
+    mask[ACB] = False
+    mask[ACM] = False
+
+
+@njit(cache=_CACHE)
+def _hold_calibration(mask):
+    """Zero the gain rows of what a held update does not change: D, b and the accelerometer's bias and matrix
+    error."""
+    mask[MAT] = False
+    mask[BIA] = False
+    _hold_accelerometer(mask)
+
+
+@njit(cache=_CACHE)
 def set_acc_matrix(s):
     """``Ei = inv(I + E)`` from the state's E (the accelerometer's sample is ``Ei (acc - ba)``)."""
     A = np.empty(9)
@@ -888,9 +903,7 @@ def _mag_update(s, p, mw, n, forced, window=0.0):
     mask = np.ones(NX, dtype=np.bool_)
     for i in range(3, 9):
         mask[i] = False
-    for i in range(21, 24):  # the field says nothing about the accelerometer (only through tilt, which it must not set)
-        mask[i] = False
-    mask[ACM] = False
+    _hold_accelerometer(mask)  # the field says nothing about the accelerometer (only through tilt, which it must not set)
     hold = forced or window > 0.0
     if hold or p[P_mag_learns_matrix] == 0.0:
         for i in range(9, 18):
@@ -1142,12 +1155,10 @@ def close_interval(s, p):
     # accelerometer and the aid correct attitude and velocity only (D, b and the accelerometer's bias held)
     cal_mask = np.ones(NX, dtype=np.bool_)
     if s[O_dec_open] > 0.5 and P[2, 2] > p[P_aid_heading_hold] ** 2:
-        cal_mask[CAL_FIRST:CAL_END] = False
-        cal_mask[ACM] = False
+        _hold_calibration(cal_mask)
     # an interval with clipped gyro samples says nothing about D and b: its rotation is partly unknown
     if s[O_sat_n] > 0.0:
-        cal_mask[CAL_FIRST:CAL_END] = False
-        cal_mask[ACM] = False
+        _hold_calibration(cal_mask)
     # Ornstein-Uhlenbeck velocity step
     phi = math.exp(-T / p[P_vel_tau])
     for i in range(3, 6):
@@ -1180,11 +1191,10 @@ def close_interval(s, p):
         if p[P_acc_offset_hold] > 0.0 and s[O_motion_scale] > p[P_acc_offset_hold]:
             # motion beyond the velocity prior: a swinging hand's body-frame mean acceleration (the centripetal
             # term of the lever arm to the joint it turns about, several m/s^2 on BROAD's fast trials) is then
-            # one with the bias, which is learnt only from calmer motion and rests (cal_mask, the velocity
-            # aid's, keeps it)
+            # one with the bias and the matrix error, which are learnt only from calmer motion and rests
+            # (cal_mask, the velocity aid's, keeps them)
             acc_mask = cal_mask.copy()
-            acc_mask[ACB.start:ACB.stop] = False
-            acc_mask[ACM] = False
+            _hold_accelerometer(acc_mask)
         nis, down = _kalman_update(s, H, y, R, acc_mask, p[P_chi2_acc])
         # the motion's intensity, estimated from the innovations (covariance matching): the velocity prior's
         # driving noise is scaled by the recent mean NIS per dimension, never below the prior's own

@@ -394,6 +394,12 @@ class _Linearised:
     acc_err: np.ndarray | None = None
 
 
+def _acc_estimated(cfg: NoiseConfig):
+    """(12,) bool: which of the accelerometer's (ba, vec(E)) the smoother estimates (``smoother_acc_bias``,
+    ``smoother_acc_matrix`` "estimate"); the others are held at the prior's mean as consider terms."""
+    return np.r_[np.full(3, cfg.smoother_acc_bias == "estimate"), np.full(9, cfg.smoother_acc_matrix == "estimate")]
+
+
 def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: WindowPrior, W, gauge_w, rest,
                inl_motion, inl_mag, lam, acc_hold=None) -> _Linearised:
     """The parameter blocks of every term at the linearisation point ``lin``; ``acc_hold`` (K-1,) bool or None:
@@ -491,7 +497,7 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
                   robust=[cfg.acc_robust, lam], rw_e=np.diff(lin.b, axis=0),
                   rw_w=1.0 / (cfg.bias_rw * np.sqrt(seg_dt)) if grid.S > 1 else np.zeros(0))
     # whitened accelerometer residuals' sensitivity to its held (consider) entries, in (ba, vec(E)) order
-    held = np.r_[np.full(3, cfg.smoother_acc_bias == "consider"), np.full(9, cfg.smoother_acc_matrix == "consider")]
+    held = ~_acc_estimated(cfg)
     acc_err = w_acc[:, None, None] * (Rb[:-1] @ GC[:, :, np.r_[9:12, 0:9]][:, :, held]) if held.any() else None
     return _Linearised(blocks, pre, qs, n_acc, n_mag, white, acc_err)
 
@@ -567,7 +573,7 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
     else:
         fixed = im[:0]
     # the accelerometer's bias and matrix error: estimated, or held at the prior's mean (consider terms)
-    est_acc = np.r_[np.full(3, cfg.smoother_acc_bias == "estimate"), np.full(9, cfg.smoother_acc_matrix == "estimate")]
+    est_acc = _acc_estimated(cfg)
     fixed = np.r_[fixed, xl.indices("dacc").ravel()[~est_acc]]
 
     stats = {"iterations": 0, "outer": 0, "status": None, "n_knots": K, "bias_segments": grid.S, "ipopt_time": 0.0,
