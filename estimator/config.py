@@ -52,7 +52,8 @@ class NoiseConfig:
         learnt as gravity turns in the body; its antisymmetric part, a rotation between the two triads, is not
         observable and keeps this prior, which D's skew part shares.  0.003 (a factory-calibrated part's
         residual) was chosen on BROAD's tuning trials among 0.002, 0.003, 0.005 when E was a consider term;
-        estimated with it, BROAD's tuning trials' EKF mean is the same (1.47 deg; 0.005: 1.54); a simulated
+        estimated with it, BROAD's tuning trials' EKF mean is the same (1.47 deg; 0.005, the default
+        edited for one run of bench/broad.py: 1.54); a simulated
         hand-held accelerometer 0.5 % off in every entry gives a D NEES inside its band (3-min flights 12.8);
     smoother_acc_bias: how the batch smoother treats the accelerometer's bias: "estimate" (a constant of the log,
         prior N(0, acc_offset_std^2), as the EKF's state) or "consider" (held at 0, its uncertainty carried in the
