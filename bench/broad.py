@@ -29,7 +29,10 @@ and are reported on the HELD-OUT trials 05, 10, 15, 27, 30, 34; means are printe
 ``--data DIR`` (repeatable) adds the trials of another folder, e.g. the rest of BROAD's 39 from
 github.com/dlaidig/broad ``data_hdf5/``: a trial in neither list is marked N (NEW: not in ../shared/data/broad)
 and gets its own mean.  The magnetometer's wait and magnet fit were chosen comparing variants on the N magnet
-trials (31, 33, 35, 36) as well: the README gives their first, clean look.
+trials (31, 33, 35, 36) as well: the README gives their first, clean look.  U (UNSEEN): the eight trials BROAD
+publishes only in ``data_mat/`` (01, 04, 06, 08, 21, 26, 28, 29; ``python bench/broad_mat.py MAT_DIR OUT_DIR``
+writes them as HDF5), first run after every setting of the code had been chosen: the clean hold-out.  A trial
+found in two folders is run once.
 Targets (issue #11): the mean total RMSE below VQF 9D's, no trial more than 2 deg worse than VQF 9D, none above
 10 deg; the smoother's mean no worse than offline VQF's.  BROAD's gyro is factory-calibrated, so the refined D
 should stay within about 2 % of I: the second table gives its diagonal and ``max |D - I|`` from CAL2.json.
@@ -65,6 +68,9 @@ CACHE = os.path.join(RESULTS, ".cache")
 
 TUNING = ("02", "07", "16", "25", "32")
 HELD_OUT = ("05", "10", "15", "27", "30", "34")
+#: BROAD's trials published only in data_mat/ (bench/broad_mat.py converts them): first run on commit 46722d3,
+#: after every setting of the code was chosen, so the one clean hold-out
+UNSEEN = ("01", "04", "06", "08", "21", "26", "28", "29")
 ESTIMATORS = ("EKF", "smoother", "VQF 9D", "offline VQF")
 WORSE_THAN_VQF = 2.0  # deg, a trial's EKF total RMSE above VQF 9D's + this is flagged
 CEILING = 10.0  # deg, a trial's EKF total RMSE above this is flagged
@@ -187,16 +193,23 @@ def error_table(results):
     lines = [head, f"{'':32s}" + "   total/head/incl" * len(ESTIMATORS)]
     for r in results:
         cells = " ".join("{:5.2f}/{:5.2f}/{:4.2f}".format(*_errs(r, n)) for n in ESTIMATORS)
-        split = "T" if r["trial"] in TUNING else "H" if r["trial"] in HELD_OUT else "N"
+        split = _split(r["trial"])
         lines.append(f"{r['trial']:2s} {split:2s} {r['class'][:26]:26s} {cells}  {flags(r)}")
     return lines
 
 
+def _split(trial):
+    """T (tuning), H (held-out), U (unseen) or N (new) for a trial number."""
+    return "T" if trial in TUNING else "H" if trial in HELD_OUT else "U" if trial in UNSEEN else "N"
+
+
 def mean_lines(results):
-    """Means of each estimator over the TUNING, HELD-OUT and all trials (failed runs left out and counted)."""
+    """Means of each estimator over the TUNING, HELD-OUT, NEW, UNSEEN and all trials (failed runs left out and
+    counted)."""
     lines = []
-    new = tuple(r["trial"] for r in results if r["trial"] not in TUNING + HELD_OUT)
-    for label, members in (("TUNING", TUNING), ("HELD-OUT", HELD_OUT), ("NEW", new), ("ALL", None)):
+    new = tuple(r["trial"] for r in results if _split(r["trial"]) == "N")
+    for label, members in (("TUNING", TUNING), ("HELD-OUT", HELD_OUT), ("NEW", new), ("UNSEEN", UNSEEN),
+                           ("ALL", None)):
         rs = [r for r in results if members is None or r["trial"] in members]
         if not rs:
             continue
@@ -251,7 +264,8 @@ def summary_lines(results):
 
 
 def header(a, files):
-    new = [os.path.basename(f)[:2] for f in files if os.path.basename(f)[:2] not in TUNING + HELD_OUT]
+    new = [os.path.basename(f)[:2] for f in files if _split(os.path.basename(f)[:2]) == "N"]
+    unseen = [os.path.basename(f)[:2] for f in files if _split(os.path.basename(f)[:2]) == "U"]
     extra = " " + " ".join(a.extra_args) if a.extra_args else ""
     return [f"BROAD, {len(files)} trials, {code_version()}; `gyrocal refine TRIAL.hdf5 --out CAL2.json "
             f"--attitude-out ATT.csv{extra}` (EKF) and the same with --smoother"
@@ -260,8 +274,20 @@ def header(a, files):
             "convention: the truth's ENU north is magnetic north).",
             f"T = TUNING trial ({', '.join(TUNING)}: settings may be chosen there), H = HELD-OUT "
             f"({', '.join(HELD_OUT)})"
-            + (", N = NEW (in no session's data: " + ", ".join(new) + ")" if new else "") + ".",
+            + (", N = NEW (in no session's data: " + ", ".join(new) + ")" if new else "")
+            + (", U = UNSEEN (data_mat/ only, first run after every setting was chosen: " + ", ".join(unseen) + ")"
+               if unseen else "") + ".",
             *([a.note] if a.note else []), ""]
+
+
+def trial_files(folders):
+    """The ``*.hdf5`` trials of ``folders``, sorted by name; a trial found in two folders (../shared/data/broad
+    and a full copy of BROAD) is run once, from the first."""
+    seen = {}
+    for d in folders:
+        for f in sorted(glob.glob(os.path.join(d, "*.hdf5"))):
+            seen.setdefault(os.path.basename(f), f)
+    return [seen[k] for k in sorted(seen)]
 
 
 def main(argv=None):
@@ -273,7 +299,7 @@ def main(argv=None):
                     help="another folder of BROAD trials (repeatable); ../shared/data/broad is always read")
     add_common_options(ap, os.path.join(RESULTS, "ekf_broad.txt"))
     a = ap.parse_args(argv)
-    files = sorted((f for d in [DATA, *a.data] for f in glob.glob(os.path.join(d, "*.hdf5"))), key=os.path.basename)
+    files = trial_files([DATA, *a.data])
     if a.trials:
         want = set(a.trials.split(","))
         files = [f for f in files if os.path.basename(f)[:2] in want]
