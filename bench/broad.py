@@ -193,12 +193,12 @@ def error_table(results):
     lines = [head, f"{'':32s}" + "   total/head/incl" * len(ESTIMATORS)]
     for r in results:
         cells = " ".join("{:5.2f}/{:5.2f}/{:4.2f}".format(*_errs(r, n)) for n in ESTIMATORS)
-        split = _split(r["trial"])
+        split = trial_split(r["trial"])
         lines.append(f"{r['trial']:2s} {split:2s} {r['class'][:26]:26s} {cells}  {flags(r)}")
     return lines
 
 
-def _split(trial):
+def trial_split(trial):
     """T (tuning), H (held-out), U (unseen) or N (new) for a trial number."""
     return "T" if trial in TUNING else "H" if trial in HELD_OUT else "U" if trial in UNSEEN else "N"
 
@@ -207,7 +207,7 @@ def mean_lines(results):
     """Means of each estimator over the TUNING, HELD-OUT, NEW, UNSEEN and all trials (failed runs left out and
     counted)."""
     lines = []
-    new = tuple(r["trial"] for r in results if _split(r["trial"]) == "N")
+    new = tuple(r["trial"] for r in results if trial_split(r["trial"]) == "N")
     for label, members in (("TUNING", TUNING), ("HELD-OUT", HELD_OUT), ("NEW", new), ("UNSEEN", UNSEEN),
                            ("ALL", None)):
         rs = [r for r in results if members is None or r["trial"] in members]
@@ -264,8 +264,8 @@ def summary_lines(results):
 
 
 def header(a, files):
-    new = [os.path.basename(f)[:2] for f in files if _split(os.path.basename(f)[:2]) == "N"]
-    unseen = [os.path.basename(f)[:2] for f in files if _split(os.path.basename(f)[:2]) == "U"]
+    new = [os.path.basename(f)[:2] for f in files if trial_split(os.path.basename(f)[:2]) == "N"]
+    unseen = [os.path.basename(f)[:2] for f in files if trial_split(os.path.basename(f)[:2]) == "U"]
     extra = " " + " ".join(a.extra_args) if a.extra_args else ""
     return [f"BROAD, {len(files)} trials, {code_version()}; `gyrocal refine TRIAL.hdf5 --out CAL2.json "
             f"--attitude-out ATT.csv{extra}` (EKF) and the same with --smoother"

@@ -26,14 +26,13 @@ than the datasheet on every axis.
 from __future__ import annotations
 
 import argparse
-import glob
 import json
 import os
 import tempfile
 
 import numpy as np
 
-from broad import DATA, HELD_OUT, RESULTS, TUNING, load_trial
+from broad import DATA, RESULTS, load_trial, trial_files, trial_split
 from initcal import quaternion as qt
 from sim.benchmark import Q_ENU_NED, add_common_options, attitude_errors, code_version, parallel_map, report, run_refine
 
@@ -104,7 +103,7 @@ def table(results, names):
     lines = [f"{'trial':8s} {'clipped':>7s} {'VQF6D ds':>8s} {'VQF6D true':>10s}  "
              + "  ".join(f"{n + ': incl, scale error % (1-sigma) x / y / z, closer':62s}" for n in names)]
     for r in results:
-        split = "T" if r["trial"] in TUNING else "H" if r["trial"] in HELD_OUT else "N"
+        split = trial_split(r["trial"])
         cells = []
         for n in names:
             c = r[n]
@@ -145,7 +144,7 @@ def main():
                          "zero is then the median output, as refine's start)")
     add_common_options(ap, os.path.join(RESULTS, "counts_broad.txt"))
     args = ap.parse_args()
-    paths = sorted(p for d in [DATA, *args.data] for p in glob.glob(os.path.join(d, "*.hdf5")))
+    paths = trial_files([DATA, *args.data])
     if args.trials:
         paths = [p for p in paths if os.path.basename(p)[:2] in args.trials.split(",")]
     names = ["EKF"] + (["smoother"] if args.smoother else [])
@@ -154,7 +153,7 @@ def main():
               f"{code_version()}; `gyrocal refine LOG.csv --gyro-unit counts --nominal-scale {args.scale:g}`"
               + (f" {' '.join(args.extra_args)}" if args.extra_args else "") + (f"; {args.note}" if args.note else ""),
               "Inclination RMSE over the movement, deg. T/H: BROAD's tuning/held-out trials for the 9D settings (none "
-              "of this bench's); N: not in ../shared/data/broad."
+              "of this bench's); N: not in ../shared/data/broad; U: BROAD's data_mat-only trials (bench/broad_mat.py)."
               + (" Logs cut to start 0.5 s before the motion (no rest at the start)." if args.start_moving else ""),
               ""]
     jobs = [(p, args.scale, args.bits, args.smoother, args.extra_args, args.start_moving) for p in paths]

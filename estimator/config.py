@@ -52,9 +52,14 @@ class NoiseConfig:
         learnt as gravity turns in the body; its antisymmetric part, a rotation between the two triads, is not
         observable and keeps this prior, which D's skew part shares.  0.003 (a factory-calibrated part's
         residual) was chosen on BROAD's tuning trials among 0.002, 0.003, 0.005 when E was a consider term;
-        estimated with it, BROAD's tuning trials' EKF mean is the same (1.47 deg; 0.005, the default
-        edited for one run of bench/broad.py: 1.54); a simulated
-        hand-held accelerometer 0.5 % off in every entry gives a D NEES inside its band (3-min flights 12.8);
+        estimated with it, BROAD's tuning trials' EKF mean is the same (1.47 deg).  0.005 (the gyro's factory
+        prior) was re-run on all 22 trials with E estimated: EKF 1.52 -> 1.58 deg, smoother 1.32 -> 1.37 (tuning
+        trials 1.47 -> 1.54 and 1.19 -> 1.30; worse on 17 and 13 of the 22), so not taken; on the simulated
+        10-min hand-held flights whose accelerometer is 0.5 % off per entry it took the D NEES from 15.4 / 14.6
+        (EKF / smoother, above the band [9.9, 14.2]) to 9.6 / 8.7 (just below it): the overconfidence there is
+        that accelerometer's error beyond this prior (bench/results/
+        ekf_broad_acc_matrix_std_005.txt, ekf_flights_acc_matrix_std_005.txt).  A simulated
+        hand-held accelerometer 0.5 % off in every entry gives a D NEES inside its band on 3-min flights (12.8);
     smoother_acc_bias: how the batch smoother treats the accelerometer's bias: "estimate" (a constant of the log,
         prior N(0, acc_offset_std^2), as the EKF's state) or "consider" (held at 0, its uncertainty carried in the
         covariance).  Estimated, on BROAD the smoother's mean total RMSE went from 1.62 to 1.48 deg (trials 10 and
