@@ -47,7 +47,7 @@ def main(folder):
     rows.append(("cross-product, propagated reference",
                  lambda: crossproduct.calibrate(log, cfg.with_(motion_reference="propagated"), segmentation=seg)))
     rows.append(("Fong", lambda: fong.calibrate(log, cfg, segmentation=seg)))
-    print(f"\n| method | time (s) | gyro scale vs datasheet (%) | median / max prediction error (deg) |")
+    print("\n| method | time (s) | gyro scale vs datasheet (%) | median / max prediction error (deg) |")
     print("|---|---|---|---|")
     for name, fn in rows:
         t0 = time.perf_counter()

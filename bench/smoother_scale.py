@@ -127,8 +127,8 @@ def main(argv=None):
         return
     sizes = list(args.minutes) + ([args.long] if args.long else [])
     rows = []
-    print(f"| minutes | samples | knots | windows | wall s | CPU s | IPOPT it. | relin. | peak RSS MB | e_D | e_b "
-          f"| max abs z | NEES | att RMSE deg |")
+    print("| minutes | samples | knots | windows | wall s | CPU s | IPOPT it. | relin. | peak RSS MB | e_D | e_b "
+          "| max abs z | NEES | att RMSE deg |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for m in sizes:
         r = run(m, args.knot)
