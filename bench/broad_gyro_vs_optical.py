@@ -20,7 +20,6 @@ Per trial, from the optical attitude (``opt_quat``, IMU -> ENU) and position (``
 from __future__ import annotations
 
 import argparse
-import glob
 import os
 import sys
 
@@ -28,8 +27,8 @@ import numpy as np
 from scipy.signal import butter, filtfilt, savgol_filter
 from scipy.spatial.transform import Rotation
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-SHARED = os.path.join(HERE, "..", "..", "shared", "data", "broad")
+from broad import DATA, trial_files
+
 BANDS = ((0.0, 0.02), (0.02, 0.2), (0.2, 0.5), (0.5, 1.0), (1.0, 3.0))
 
 
@@ -101,9 +100,9 @@ def main(argv=None):
     ap.add_argument("--window", type=float, default=10.0, help="window of the rotation error, s (default 10)")
     ap.add_argument("--out", default=None, help="also write the report here")
     a = ap.parse_args(argv)
-    paths = sorted({os.path.realpath(p) for d in [SHARED, *a.data] for p in glob.glob(os.path.join(d, "*.hdf5"))})
+    paths = trial_files([DATA, *a.data])
     if not paths:
-        sys.exit(f"no BROAD trials in {SHARED} or --data")
+        sys.exit(f"no BROAD trials in {DATA} or --data")
     lines = ["BROAD's gyro against its optical truth (no estimator); trials: " + ", ".join(
         os.path.basename(p)[:2] for p in paths), "",
         "trial  gain x/y/z (gyro vs optical rate, < 2 Hz)   lever r (m, body) x/y/z   velocity explained"]

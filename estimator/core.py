@@ -125,7 +125,6 @@ NX = 34  #: size of the error state
 ATT, VEL, VCL, MAT, BIA, ACB, ACM = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 18), slice(18, 21),
                                      slice(21, 24), slice(25, 34))
 DEC = 24  #: the reference field's heading error
-N_CONSIDER = NX  #: error states from here on are consider states: never updated (none)
 
 #: name -> size of each field of the state vector ``s``, in order.
 _FIELDS = [
@@ -805,7 +804,7 @@ def _kalman_update(s, H, y, R, mask, chi2_gate):
         down = True
     # K = P H^T S^-1 = HP^T S^-1, masked rows zero
     K = np.zeros((NX, m))
-    for i in range(N_CONSIDER):
+    for i in range(NX):
         if mask[i]:
             for j in range(m):
                 acc = 0.0

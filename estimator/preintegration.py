@@ -118,8 +118,8 @@ def velocity_increments(t, acc, pre: Preintegrated, knots, step, error_jacobian=
     world-frame increment is then ``R(q_k) F_k + g_ned T_k``.
 
     ``error_jacobian``: also return ``-dF_k / d[vec(E), ba]`` (3x12): the accelerometer's scale/misalignment
-    error E (it reads ``(I + E) f + ba``, E row-major) and its bias ba, m/s^2 (the EKF's consider and bias
-    states), ``G_k[i, 3j + l] = T_k mean_s R(sub)_ij f_l`` and ``C_k = T_k mean_s R(sub)``."""
+    error E (it reads ``(I + E) f + ba``, E row-major) and its bias ba, m/s^2 (the EKF's states of the same
+    names), ``G_k[i, 3j + l] = T_k mean_s R(sub)_ij f_l`` and ``C_k = T_k mean_s R(sub)``."""
     grid = IntervalGrid.of(t, knots, step)
     f = acc[grid.idx]
     ok = grid.valid & np.all(np.isfinite(f), axis=-1)

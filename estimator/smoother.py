@@ -708,9 +708,9 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
 
 
 def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, residuals, rest, grid: _Grid,
-                mag: _Mag, consider_std=None, est_acc=None, heading_std=0.0):
-    """Marginal covariance of (D, b at the end, the accelerometer's bias) and information of (last attitude, last
-    velocity, D, b, ba) for the next window, from the Gauss-Newton Hessian at the optimum (module docstring).
+                mag: _Mag, consider_std, est_acc, heading_std=0.0):
+    """Marginal covariance of (D, b at the end, the accelerometer's estimated bias and matrix entries) and
+    information of (last attitude, last velocity, the same) for the next window, from the Gauss-Newton Hessian at the optimum (module docstring).
 
     Each residual group g (gyro, acc, motion, rest, mag, bias_rw) has ``s_g = chi2_g / (m_g - p_g)``, its
     chi-square per degree of freedom: ``m_g`` residuals, ``p_g = tr(H^-1 H_g)`` the parameters they determine
@@ -801,7 +801,7 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
     C = cov_w[np.ix_(sel, sel)]
     C = 0.5 * (C + C.T)
     reported = C[6:, 6:].copy()
-    if consider_std is not None and len(consider_std) and "acc" in Jg:
+    if len(consider_std) and "acc" in Jg:
         # the accelerometer's held entries, not estimated but uncertain (Schmidt): the estimate moves by -H^-1 J^T dr/dc
         # per unit of it, and the reported covariance
         # gains that times its variance (not the information handed to the next window, which would count the

@@ -8,8 +8,7 @@ One window of ``K`` knots and ``S`` bias segments.  Decision vector (:func:`deci
     db    (S x 3)  change of each bias segment from its linearisation point, output unit
     dacc  (12)     change of the accelerometer's bias (3, m/s^2, body frame) and of its scale/misalignment error
                    vec(E) (9, row-major; it reads ``(I + E) f + ba``) from their linearisation point (the EKF's
-                   states); the bias, m/s^2, body frame (the EKF's
-                   bias state: the accelerometer reads ``f + ba``)
+                   states of the same names)
     m     (3)      the Earth field in NED (field mode; otherwise fixed by its bounds)
 
 Terms (each a CasADi ``Function`` of its local variables, mapped over the knots):
