@@ -353,7 +353,7 @@ def predict(s, p, u0, u1, u2, dt):
                 k = s[O_sat_run + i]
                 sig = p[P_sat_excess] * abs(ui - b[i])
                 if sig * k * dt < 0.5:
-                    v = sig * sig * (2.0 * k - 1.0) / (dt * dt)
+                    v = sig * sig * (2.0 * k - 1.0)
                     for r in range(3):
                         for c in range(3):
                             Qa[r * 3 + c] += v * A[r, i] * A[c, i]

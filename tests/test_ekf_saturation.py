@@ -7,12 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from estimator import GyroCalEKF, noise_from_rest
+from estimator import GyroCalEKF, core, noise_from_rest
 from estimator.config import factory_prior
 from gyrocal.checks import saturation_rails
 from gyrocal.cli import main
 from gyrocal.csvlog import write_csv
 from initcal import GyroCalibration
+from initcal import quaternion as qt
 from sim.benchmark import attitude_errors
 from sim.flight import offset_calibration, simulate_flight
 from sim.motion import HandheldConfig
@@ -74,3 +75,23 @@ def test_bad_rails_are_refused():
     with pytest.raises(ValueError, match=r"gyro_rails must be \(\(lo_x, hi_x\), \(lo_y, hi_y\), \(lo_z, hi_z\)\) "
                                          r"with lo < hi, got \(\(1, -1\), \(0, 1\), \(0, 1\)\)"):
         GyroCalEKF(gyro_rails=((1, -1), (0, 1), (0, 1)))
+
+
+def test_a_clipped_sample_opens_the_attitude_by_the_rotation_it_hides():
+    """The model's equation: n consecutive samples at a rail hide a rotation of sat_excess |rail - b| n dt
+    about that axis (rad), the rate beyond the rail the same through the run; the attitude's variance about
+    the axis grows by its square on top of the gyro's white noise (n gyro_noise^2 dt).  Checked on the open
+    interval of a filter at rest, D = I, b = 0, a rail at 1 rad/s on x."""
+    dt, n = 0.01, 20
+    cal = GyroCalibration(np.eye(3), np.zeros(3), np.diag([1e-12] * 12))
+    ekf = GyroCalEKF(cal, rate=1 / dt, gyro_rails=((-1.0, 1.0),) * 3)
+    closed = 0
+    while not (ekf.initialized and closed & core.F_UPDATE):  # at rest until an interval has just closed
+        closed = ekf.step([0.0, 0.0, 0.0], [0.0, 0.0, -9.81], dt=dt)
+    P0 = ekf.P[0:3, 0:3]
+    for _ in range(n):
+        ekf.predict([1.0, 0.0, 0.0], dt)
+    axis = qt.to_matrix(ekf.q)[:, 0]  # body x in the world frame (the error state's frame)
+    grown = axis @ (ekf.P[0:3, 0:3] - P0) @ axis
+    expected = (ekf.noise.sat_excess * 1.0 * n * dt) ** 2 + n * ekf.noise.gyro_noise ** 2 * dt
+    assert grown == pytest.approx(expected, rel=0.02)
