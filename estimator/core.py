@@ -352,7 +352,9 @@ def predict(s, p, u0, u1, u2, dt):
                 s[O_sat_run + i] += 1.0
                 k = s[O_sat_run + i]
                 sig = p[P_sat_excess] * abs(ui - b[i])
-                if sig * k * dt < 0.5:
+                # one sample's hidden rotation, rad: A's column carries dt and the output unit's scale (M)
+                one = sig * math.sqrt(A[0, i] * A[0, i] + A[1, i] * A[1, i] + A[2, i] * A[2, i])
+                if one * k < 0.5:
                     v = sig * sig * (2.0 * k - 1.0)
                     for r in range(3):
                         for c in range(3):

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from estimator import GyroCalEKF, core, noise_from_rest
+from estimator import GyroCalEKF, NoiseConfig, core, noise_from_rest
 from estimator.config import factory_prior
 from gyrocal.checks import saturation_rails
 from gyrocal.cli import main
@@ -95,3 +95,24 @@ def test_a_clipped_sample_opens_the_attitude_by_the_rotation_it_hides():
     grown = axis @ (ekf.P[0:3, 0:3] - P0) @ axis
     expected = (ekf.noise.sat_excess * 1.0 * n * dt) ** 2 + n * ekf.noise.gyro_noise ** 2 * dt
     assert grown == pytest.approx(expected, rel=0.02)
+
+
+def test_a_clipped_counts_gyro_opens_the_attitude_as_a_rad_s_one():
+    """The same rail in counts (30 per rad/s, D = 30 I, the rail at 30 counts): the hidden rotation and its
+    bound (0.5 rad, the error state's linear range) are in rad, whatever the output unit."""
+    dt, n, scale = 0.01, 20, 30.0
+    grown = []
+    for k in (1.0, scale):
+        cal = GyroCalibration(k * np.eye(3), np.zeros(3), np.diag([1e-12] * 12))
+        noise = NoiseConfig().for_gyro_scale(k)
+        ekf = GyroCalEKF(cal, noise, rate=1 / dt, gyro_rails=((-k, k),) * 3)
+        closed = 0
+        while not (ekf.initialized and closed & core.F_UPDATE):
+            closed = ekf.step([0.0, 0.0, 0.0], [0.0, 0.0, -9.81], dt=dt)
+        P0 = ekf.P[0:3, 0:3]
+        for _ in range(n):
+            ekf.predict([k, 0.0, 0.0], dt)
+        axis = qt.to_matrix(ekf.q)[:, 0]
+        grown.append(axis @ (ekf.P[0:3, 0:3] - P0) @ axis)
+    assert grown[1] == pytest.approx(grown[0], rel=1e-6)
+    assert grown[0] == pytest.approx((0.5 * n * dt) ** 2, rel=0.05)
