@@ -111,6 +111,9 @@ class NoiseConfig:
     sat_excess: 1-sigma of the rate beyond a clipped gyro axis's rail (``EKFOptions.gyro_rails``), as a share
         of the rail's distance from the bias, unitless: a hand that turns the sensor past its range does so for a
         few tens of ms, rarely at more than 1.5 times the range;
+    stuck_rate_std: rad/s, 1-sigma of the rate a stuck gyro axis (``EKFOptions.gyro_stuck_time``) no longer reads,
+        independent between update intervals: an order of magnitude of a hand's or a vehicle's rotation rate
+        (the simulated hand-held motion's is 0.6 rad/s RMS per axis), not fitted;
     zupt_std: velocity at a detected rest, m/s (the smoother's zero-velocity term; the EKF's only with
         ``EKFOptions.rest_zero_velocity``); 0: none (a vehicle cruising steadily looks like a rest to an IMU:
         its velocity is not zero);
@@ -145,6 +148,7 @@ class NoiseConfig:
     rest_rate_std: float = 0.003
     rest_quant_std: float = 0.0
     sat_excess: float = 0.5
+    stuck_rate_std: float = 1.0
     zupt_std: float = 0.02
     gravity: float = 9.80665
     mag_gate_rel: float = 0.15
@@ -277,7 +281,15 @@ class EKFOptions:
     gyro_rails: ``((lo_x, hi_x), (lo_y, hi_y), (lo_z, hi_z))`` in the gyro's output unit, or None (no rail): a
         raw sample at or beyond an axis's rail is clipped, its rate beyond unknown (``NoiseConfig.sat_excess``)
         and its interval does not change D, b or the accelerometer's bias.  ``gyrocal refine`` finds the rails
-        in the log (:func:`gyrocal.checks.saturation_rails`); a datasheet's full-scale range gives them too.
+        in the log (:func:`gyrocal.checks.saturation_rails`); a datasheet's full-scale range gives them too;
+    gyro_stuck_time: s; a gyro axis whose raw output repeats the sample before exactly for this long (and at
+        least 20 samples), each time while another axis's output changes, is stuck (a frozen channel, a bus
+        that repeats one register): its rate is then taken as zero and unknown (``NoiseConfig.stuck_rate_std``),
+        its intervals change neither D nor b, until it changes again (CAL2.json's ``n_gyro_stuck`` counts the
+        samples).  A sensor whose noise dithers its output repeats a value a few samples at most (1-9 on the
+        real logs of ``tests/data``); a converter quieter than its step repeats one through rests and slow
+        motion, so ``gyrocal refine`` sets None (no detection) for a log whose rest noise is below its step
+        (:func:`estimator.config.stuck_time_for`).  None: no detection.
     """
 
     update_rate: float = 10.0
@@ -311,6 +323,7 @@ class EKFOptions:
     aid_heading_hold: float = 10.0
     align_heading_std: float = 3.0
     gyro_rails: tuple | None = None
+    gyro_stuck_time: float | None = 0.25
 
     def to_dict(self):
         d = asdict(self)
@@ -382,6 +395,27 @@ def resolution(x):
     return out
 
 
+def stuck_time_for(gyro, rest_info=None):
+    """``EKFOptions.gyro_stuck_time`` for a log's raw ``gyro`` (N, 3, output unit): the default where its noise
+    dithers the output, None (no stuck-axis detection) where it may not: a converter quieter than its step
+    reads one value through a rest and through slow motion on an axis, which would be taken for stuck.
+    ``rest_info``: :func:`noise_from_rest`'s info; with a measured rest the rule is on when the rest's noise
+    is at least one step on every axis (BROAD 1.4-1.9 steps, Xsens counts 27; the imucal Ferraris session
+    0.8-0.9, BROAD's gyro read by a 10-bit converter 1/6: off); without one, only for an output whose step is
+    floating-point rounding (below 1e-6 of its largest value)."""
+    g = np.asarray(gyro, dtype=float)
+    step = resolution(g)
+    rest_std = (rest_info or {}).get("gyro_rest_std")
+    if rest_std is not None:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dither = np.where(step > 0, np.asarray(rest_std, dtype=float) / np.where(step > 0, step, 1.0), np.inf)
+        on = bool(np.all(dither >= 1.0))
+    else:
+        big = np.nanmax(np.abs(g), axis=0) if len(g) else np.zeros(3)
+        on = bool(np.all(step <= 1e-6 * big))
+    return EKFOptions.gyro_stuck_time if on else None
+
+
 def _rest_std(rest, step):
     """Mean over the axes of the per-sample noise of the rest's samples ``rest`` (n, k), never below the
     quantisation noise ``step / sqrt(12)`` (``step``: :func:`resolution` of the whole column; a converter whose
@@ -408,7 +442,8 @@ def noise_from_rest(log, seconds=20.0, base: NoiseConfig | None = None):
     per sample), ``mag_noise`` (magnetometer unit per sample) and ``rest_quant_std`` (gyro output unit)
     replaced by the measured values (never below the quantisation noise of the data, :func:`resolution` /
     sqrt(12)), ``info`` says what was measured (``rest_s``, the rest's mean gyro ``gyro_mean`` in output units:
-    the bias at rest, ``gyro_resolution``: its step per axis, output units).
+    the bias at rest, ``gyro_rest_std``: its per-sample std per axis, ``gyro_resolution``: its step per axis,
+    output units).
     """
     base = base or NoiseConfig()
     t = np.asarray(log.t, dtype=float)
@@ -444,5 +479,5 @@ def noise_from_rest(log, seconds=20.0, base: NoiseConfig | None = None):
             changes["mag_noise"] = max(_rest_std(m_rest, resolution(m)),
                                        1e-3 * float(np.median(np.linalg.norm(m_rest, axis=1))))
     info = {"rest_s": float((t[end - 1] - t[0])), "gyro_mean": np.mean(g[sl], axis=0).tolist(),
-            "gyro_resolution": step.tolist(), **changes}
+            "gyro_rest_std": np.std(g[sl], axis=0).tolist(), "gyro_resolution": step.tolist(), **changes}
     return replace(base, **changes), info

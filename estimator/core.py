@@ -146,6 +146,9 @@ _FIELDS = [
     ("rest_prev", 1),
     # a clipped gyro: consecutive samples at each axis's rail, and the open interval's count of clipped samples
     ("sat_run", 3), ("sat_n", 1),
+    # a stuck gyro axis: the previous raw sample, each axis's run of exact repeats while another axis changed,
+    # and the open interval's count of stuck samples per axis
+    ("stuck_prev", 3), ("stuck_run", 3), ("stuck_iv", 3),
     # magnetic reference (NED vectors, magnetometer unit) and disturbance bookkeeping (s)
     ("mag_ref", 3), ("mag_home", 3), ("mag_cand", 3), ("mag_cand_time", 1), ("mag_reject_time", 1), ("mag_disagree_time", 1),
     ("mag_disturbed", 1), ("mag_clearing", 1), ("mag_clear_time", 1),
@@ -158,7 +161,7 @@ _FIELDS = [
     # counters
     ("n_samples", 1), ("n_intervals", 1), ("n_acc", 1), ("n_acc_downweighted", 1), ("n_mag", 1),
     ("n_mag_rejected", 1), ("n_mag_forced", 1), ("n_rest", 1), ("n_mag_new_ref", 1), ("n_mag_offsets", 1), ("n_vel", 1),
-    ("n_vel_downweighted", 1), ("n_vel_unreferenced", 1), ("n_gyro_clipped", 1),
+    ("n_vel_downweighted", 1), ("n_vel_unreferenced", 1), ("n_gyro_clipped", 1), ("n_gyro_stuck", 1),
     # outcome of the last closed interval
     ("last_acc_y", 3), ("last_acc_nis", 1), ("last_mag_y", 3), ("last_mag_nis", 1), ("last_vel_nis", 1), ("last_flags", 1),
     ("last_S", 9),
@@ -179,8 +182,9 @@ PARAMS = ["gyro_noise", "matrix_rw", "bias_rw", "acc_noise", "acc_bias", "vel_st
           "init_heading_std", "max_open_time", "mag_learns_matrix", "mag_heading_th", "mag_heading_reject_time", "mag_bad_share", "motion_tau",
           "acc_offset_rw", "gap_ang_acc", "nominal_dt", "vel_aid_std", "declination", "declination_std", "aid_heading_hold", "align_heading_std", "mag_clear_time", "mag_offset",
           "acc_offset_hold", "rest_quant_std", "sat_lo_x", "sat_lo_y", "sat_lo_z", "sat_hi_x", "sat_hi_y",
-          "sat_hi_z", "sat_excess"]
+          "sat_hi_z", "sat_excess", "stuck_n", "stuck_rate_std"]
 PI = {name: i for i, name in enumerate(PARAMS)}
+N_PARAMS = len(PARAMS)
 
 # flags of an update interval (``last_flags`` and the batch result's ``flags``): bit values
 F_UPDATE, F_ACC, F_ACC_DOWN, F_MAG, F_MAG_REJECTED, F_MAG_FORCED, F_REST, F_MAG_NEW_REF, F_LEVEL, F_VEL = (
@@ -300,6 +304,64 @@ def gap_rotation_std(dt, dn, ang_acc):
 
 # ---------------------------------------------------------------------------------------------- per sample
 @njit(cache=_CACHE)
+def _stuck_axes(s, p, u0, u1, u2):
+    """Bits (1 x, 2 y, 4 z) of the gyro axes that are stuck at this raw sample: an axis whose output has
+    repeated the sample before exactly, ``stuck_n`` times in a row, each time while another axis's changed (a
+    row whose three axes all repeat is a logger's held row: it neither counts nor breaks a run), and not at its
+    rail.  A sensor whose noise dithers its output never does that (``EKFOptions.gyro_stuck_time``);
+    ``stuck_n`` 0: no detection."""
+    prev = s[O_stuck_prev:O_stuck_prev + 3]
+    run = s[O_stuck_run:O_stuck_run + 3]
+    same0, same1, same2 = u0 == prev[0], u1 == prev[1], u2 == prev[2]
+    if not (same0 and same1 and same2):
+        run[0] = run[0] + 1.0 if same0 else 0.0
+        run[1] = run[1] + 1.0 if same1 else 0.0
+        run[2] = run[2] + 1.0 if same2 else 0.0
+    prev[0], prev[1], prev[2] = u0, u1, u2
+    n = p[P_stuck_n]
+    if n <= 0.0:
+        return 0
+    bits = 0
+    u = (u0, u1, u2)
+    for i in range(3):
+        # an axis at its rail repeats the rail's value: clipped (the rail's model), not stuck
+        if run[i] >= n and p[P_sat_lo_x + i] < u[i] < p[P_sat_hi_x + i]:
+            bits |= 1 << i
+    return bits
+
+
+def stuck_samples(seconds, rate):
+    """``stuck_n`` (repeats) from ``EKFOptions.gyro_stuck_time`` (s; None: 0, no detection) at ``rate`` Hz:
+    never fewer than 20 (a dithered output's longest runs of exact repeats on the real logs of ``tests/data``:
+    1-9 samples)."""
+    return 0.0 if seconds is None else float(max(20, math.ceil(seconds * rate)))
+
+
+@njit(cache=_CACHE)
+def stuck_mask(gyro, n, lo, hi):
+    """(N, 3) bool: the raw samples of ``gyro`` (N, 3) that :func:`_stuck_axes` takes as stuck (``n`` repeats,
+    ``lo``/``hi`` (3,) each axis's rails), run from the first sample: the EKF's rule, for the smoother, which
+    also marks the n repeats before the rule could tell (the EKF counts them when it does)."""
+    s = np.zeros(STATE_SIZE)
+    p = np.zeros(N_PARAMS)
+    p[P_stuck_n] = n
+    for i in range(3):
+        p[P_sat_lo_x + i] = lo[i]
+        p[P_sat_hi_x + i] = hi[i]
+    out = np.zeros(gyro.shape, dtype=np.bool_)
+    m = int(n)
+    for k in range(gyro.shape[0]):
+        bits = _stuck_axes(s, p, gyro[k, 0], gyro[k, 1], gyro[k, 2])
+        for i in range(3):
+            if (bits >> i) & 1 == 1:
+                out[k, i] = True
+                if k >= m and not out[k - 1, i]:
+                    for j in range(k - m + 1, k):
+                        out[j, i] = True
+    return out
+
+
+@njit(cache=_CACHE)
 def predict(s, p, u0, u1, u2, dt):
     """Propagate the attitude over one gyro sample and accumulate the interval's transition and noise.
 
@@ -308,6 +370,14 @@ def predict(s, p, u0, u1, u2, dt):
     """
     M = s[O_M:O_M + 9]
     b = s[O_b:O_b + 3]
+    stuck = _stuck_axes(s, p, u0, u1, u2)
+    # a stuck axis reads nothing: its rate is taken as zero (the bias), its rotation as unknown (below)
+    if stuck & 1:
+        u0 = b[0]
+    if stuck & 2:
+        u1 = b[1]
+    if stuck & 4:
+        u2 = b[2]
     e0, e1, e2 = u0 - b[0], u1 - b[1], u2 - b[2]
     w0 = M[0] * e0 + M[1] * e1 + M[2] * e2
     w1 = M[3] * e0 + M[4] * e1 + M[5] * e2
@@ -364,6 +434,26 @@ def predict(s, p, u0, u1, u2, dt):
         if clipped:
             s[O_sat_n] += 1.0
             s[O_n_gyro_clipped] += 1.0
+        # a stuck axis: the rate it no longer reads is unknown (1-sigma stuck_rate_std, rad/s), the same within
+        # an update interval and independent between them (a hand's or a vehicle's rate changes within a
+        # fraction of a second); the samples before it was recognised (stuck_n of them) count as this
+        # interval's; its interval changes neither D nor b
+        if stuck:
+            s[O_sat_n] += 1.0
+            s[O_n_gyro_stuck] += 1.0
+            one = p[P_stuck_rate_std] * dt
+            for i in range(3):
+                if stuck & (1 << i):
+                    first = s[O_stuck_iv + i] == 0.0
+                    k0 = s[O_stuck_iv + i]
+                    k1 = k0 + (p[P_stuck_n] if first and s[O_stuck_run + i] == p[P_stuck_n] else 1.0)
+                    s[O_stuck_iv + i] = k1
+                    na = math.sqrt(A[0, i] * A[0, i] + A[1, i] * A[1, i] + A[2, i] * A[2, i])
+                    if na > 0.0 and one * k1 < 0.5:
+                        v = one * one * (k1 * k1 - k0 * k0) / (na * na)
+                        for r in range(3):
+                            for c in range(3):
+                                Qa[r * 3 + c] += v * A[r, i] * A[c, i]
         # a gap in the samples: the rate over it is held, and the rotation it hides is uncertain in every
         # direction (world frame)
         sg = gap_rotation_std(dt, p[P_nominal_dt], p[P_gap_ang_acc])
@@ -1302,6 +1392,8 @@ def _open_interval(s):
     s[O_rate_sum] = 0.0
     s[O_rest_all] = 1.0
     s[O_sat_n] = 0.0
+    for i in range(3):
+        s[O_stuck_iv + i] = 0.0
 
 
 @njit(cache=_CACHE)

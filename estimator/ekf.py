@@ -36,11 +36,11 @@ from initcal.model import GyroCalibration
 from . import core
 from .config import DECLINATION_GIVEN_STD_DEG, EKFOptions, NoiseConfig, config_from_dict, factory_prior
 
-STATE_VERSION = 11
+STATE_VERSION = 12
 #: the kernel's counters: CAL.json's diagnostics under these names, ``n_updates`` without the ``n_``
 _COUNTERS = ("n_samples", "n_intervals", "n_acc", "n_acc_downweighted", "n_mag", "n_mag_rejected", "n_mag_forced",
              "n_rest", "n_mag_new_ref", "n_mag_offsets", "n_vel", "n_vel_downweighted", "n_vel_unreferenced",
-             "n_gyro_clipped")
+             "n_gyro_clipped", "n_gyro_stuck")
 #: fields of the kernel state that describe the last interval's outcome (outputs, not needed to resume)
 _OUTCOME = {"last_acc_y", "last_acc_nis", "last_mag_y", "last_mag_nis", "last_vel_nis", "last_flags", "last_S"}
 
@@ -55,7 +55,7 @@ def _nominal(s):
                            [math.atan2(ref[1], ref[0])], part("E")])[:, None]
 
 
-def _rails(rails):
+def rail_params(rails):
     """The kernel's ``sat_lo_*``/``sat_hi_*`` from ``EKFOptions.gyro_rails`` (-/+1e300, finite as the state's
     parameters must be: no rail)."""
     lo, hi = np.full(3, -1e300), np.full(3, 1e300)
@@ -181,7 +181,8 @@ class GyroCalEKF(ExtendedKalmanFilter):
             mag_heading_th=math.radians(o.mag_heading_th), mag_heading_reject_time=o.mag_heading_reject_time,
             mag_bad_share=o.mag_bad_share, mag_clear_time=o.mag_clear_time, mag_offset=float(o.mag_offset), motion_tau=n.motion_tau, acc_offset_rw=n.acc_offset_rw,
             acc_offset_hold=n.acc_offset_hold, rest_quant_std=n.rest_quant_std, sat_excess=n.sat_excess,
-            **_rails(o.gyro_rails),
+            stuck_n=core.stuck_samples(o.gyro_stuck_time, self.rate), stuck_rate_std=n.stuck_rate_std,
+            **rail_params(o.gyro_rails),
             gap_ang_acc=n.gap_ang_acc, nominal_dt=1.0 / self.rate, vel_aid_std=n.vel_aid_std,
             declination=math.radians(o.declination or 0.0), aid_heading_hold=math.radians(o.aid_heading_hold),
             align_heading_std=math.radians(o.align_heading_std),

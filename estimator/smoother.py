@@ -73,8 +73,8 @@ from initcal.imulog import ImuLog
 from initcal.model import GyroCalibration
 
 from .config import EKFOptions, NoiseConfig, factory_prior
-from .core import gap_rotation_std
-from .ekf import GyroCalEKF
+from .core import gap_rotation_std, stuck_mask, stuck_samples
+from .ekf import GyroCalEKF, rail_params
 from .preintegration import (aid_at_knots, chart, chart_inv, initial_attitude, initial_velocity, knot_indices,
                              knot_windows, preintegrate, rest_intervals, spread, velocity_increments, window_mean)
 from .smoother_problem import (MAG_COLS, MAG_MODES, MOTION_COLS, N_PRIOR, REST_COLS, Problem, assemble,
@@ -256,7 +256,10 @@ class _Grid:
     knot interval hide (:func:`estimator.core.gap_rotation_std`, the EKF's); ``clip_var`` (K-1,) (output unit
     s)^2, the variance of the rotation its clipped gyro samples hide (``EKFOptions.gyro_rails``: the rate beyond
     a rail unknown, ``NoiseConfig.sat_excess`` times the rail's distance from the resting output, as the EKF's,
-    and the same through the interval's samples; the EKF also carries it across intervals of one run)."""
+    and the same through the interval's samples; the EKF also carries it across intervals of one run);
+    ``stuck_var`` (K-1,) rad^2, the variance of the rotation its stuck gyro samples hide (``stuck`` (N, 3),
+    :func:`estimator.core.stuck_mask`: each axis's rate unknown, ``NoiseConfig.stuck_rate_std``, the same
+    through the interval's samples and independent between intervals and axes, as the EKF's)."""
 
     knots: np.ndarray
     step: int
@@ -264,6 +267,7 @@ class _Grid:
     seg_t: np.ndarray
     gap_var: np.ndarray
     clip_var: np.ndarray
+    stuck_var: np.ndarray
 
     @property
     def K(self):
@@ -274,7 +278,8 @@ class _Grid:
         return len(self.seg_t)
 
     @classmethod
-    def of(cls, t, knots, step, bias_rw, bias_segment, gap_ang_acc, gyro=None, rails=None, sat_excess=0.5):
+    def of(cls, t, knots, step, bias_rw, bias_segment, gap_ang_acc, gyro=None, rails=None, sat_excess=0.5,
+           stuck=None, stuck_rate_std=1.0):
         K = len(knots)
         S = max(1, int(round((t[knots[-1]] - t[knots[0]]) / bias_segment))) if bias_rw > 0 else 1
         per = int(np.ceil((K - 1) / S))
@@ -287,18 +292,23 @@ class _Grid:
         gap_var = np.zeros(K - 1)
         np.add.at(gap_var, np.minimum(np.searchsorted(knots, gaps, side="right") - 1, K - 2),
                   [gap_rotation_std(float(step_dt[j]), dn, gap_ang_acc) ** 2 for j in gaps])
-        clip_var = np.zeros(K - 1)
+        clip_var, stuck_var = np.zeros(K - 1), np.zeros(K - 1)
+        iv = np.minimum(np.searchsorted(knots, np.arange(knots[0], knots[-1]), side="right") - 1, K - 2)
+        if stuck is not None:
+            for i in range(3):
+                n = np.bincount(iv[stuck[knots[0]:knots[-1], i]], minlength=K - 1)
+                stuck_var += (stuck_rate_std * n * dn) ** 2
         if rails is not None and gyro is not None:
             r = np.asarray(rails, dtype=float)
             g = np.asarray(gyro, dtype=float)[knots[0]:knots[-1]]
-            iv = np.minimum(np.searchsorted(knots, np.arange(knots[0], knots[-1]), side="right") - 1, K - 2)
             rest_level = np.median(g, axis=0)
             for i in range(3):
                 for rail, hit in ((r[i, 0], g[:, i] <= r[i, 0]), (r[i, 1], g[:, i] >= r[i, 1])):
                     if np.isfinite(rail) and hit.any():
                         n = np.bincount(iv[hit], minlength=K - 1)
                         clip_var += (sat_excess * abs(rail - rest_level[i]) * n * dn) ** 2
-        return cls(knots, step, seg, np.array([mid[seg == j].mean() for j in range(S)]), gap_var, clip_var)
+        return cls(knots, step, seg, np.array([mid[seg == j].mean() for j in range(S)]), gap_var, clip_var,
+                   stuck_var)
 
 
 @dataclass
@@ -422,7 +432,8 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
     # not pin b to it (the EKF lets b jump at a rest's ends instead)
     n_rest = int(np.count_nonzero(rest))
     rest_var = np.where(rest, n_rest * (cfg.rest_quant_std * dts) ** 2, 0.0)
-    w_gyro = 1.0 / np.sqrt(cfg.gyro_noise**2 * dts + scale**2 * grid.gap_var + rest_var + grid.clip_var)
+    w_gyro = 1.0 / np.sqrt(cfg.gyro_noise**2 * dts + scale**2 * (grid.gap_var + grid.stuck_var) + rest_var
+                           + grid.clip_var)
     gyro = np.hstack([A, qt.conjugate(pre.dq), pre.jac.reshape(-1, 36), np.broadcast_to(lin.D, (K - 1, 9)),
                       w_gyro[:, None]])
     # motion: the accelerometer's velocity increment and the Ornstein-Uhlenbeck velocity prior (the EKF's)
@@ -512,9 +523,26 @@ def _residuals(problem: Problem, x, p, mode):
     return rg, ra, ro, rr, (rm if mode != "off" else None)
 
 
+def _stuck_read_as_bias(log, ekf_opts, bias):
+    """The window's log with the gyro samples the EKF's rule takes as stuck (``EKFOptions.gyro_stuck_time``,
+    :func:`estimator.core.stuck_mask`) read as zero rate (``bias``, output unit: the linearisation's), and that
+    mask (N, 3), or None where none is."""
+    n = stuck_samples(ekf_opts.gyro_stuck_time, log.rate)
+    if n <= 0 or len(log) <= n:
+        return log, None
+    r = rail_params(ekf_opts.gyro_rails)
+    lo, hi = (np.array([r[f"sat_{side}_{a}"] for a in "xyz"]) for side in ("lo", "hi"))
+    mask = stuck_mask(np.ascontiguousarray(log.gyro, dtype=float), n, lo, hi)
+    if not mask.any():
+        return log, None
+    out = dataclasses.replace(log, gyro=np.where(mask, np.asarray(bias, dtype=float), log.gyro))
+    return out, mask
+
+
 def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
     """Solve one window: robust pass, refit, relinearisation to the fixed point, covariance."""
     log, cfg = win.log, opts.noise
+    log, stuck = _stuck_read_as_bias(log, opts.ekf, np.asarray(win.theta_lin, float)[9:])
     t = log.t
     K = len(win.knots)
     if K < 3:
@@ -527,7 +555,8 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
         if getattr(cfg, name) not in ("estimate", "consider"):
             raise ValueError(f"unknown {name} {getattr(cfg, name)!r}; use 'estimate' or 'consider'")
     grid = _Grid.of(t, win.knots, win.step, cfg.bias_rw, opts.bias_segment, cfg.gap_ang_acc, gyro=log.gyro,
-                    rails=opts.ekf.gyro_rails, sat_excess=cfg.sat_excess)
+                    rails=opts.ekf.gyro_rails, sat_excess=cfg.sat_excess, stuck=stuck,
+                    stuck_rate_std=cfg.stuck_rate_std)
     prior = win.prior
     theta = np.asarray(win.theta_lin, float)
     qbar = qt.normalize(win.knot_quat)

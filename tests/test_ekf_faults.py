@@ -7,8 +7,9 @@ Simulated faults are injected into one 90 s hand-held flight (:class:`sim.motion
 B = 40 s; the filter starts from the true calibration with a tight prior (1e-5 per entry), so that what the
 fault does to D and b shows.  "before" is 10 s <= t < A, "during" A <= t < B, "after" t >= B + 15 s.
 
-The filter has no recovery heuristics: the velocity state, the down-weighting chi-square gate and the
-magnetometer's disturbance model are what handles each fault.  Each scenario has two tests: the bounds the
+The filter has no recovery heuristics: the velocity state, the down-weighting chi-square gate, the
+magnetometer's disturbance model and the gyro's models of a clipped or stuck axis (a reading that is not one)
+are what handles each fault.  Each scenario has two tests: the bounds the
 filter meets (measured values in ``GUARDS``; a regression fails them) and the target (15 s after the fault as
 good as the clean run, D within 3 sigma of its start), marked ``xfail(strict=True)`` where the model does not
 meet it -- the measured numbers are in the reason.
@@ -145,7 +146,8 @@ SCENARIOS = {"clean": lambda f: f, "spikes": _spikes, "gyro_spikes": _gyro_spike
 
 #: bounds the filter meets (deg; dD: max |D - D_true| at the end); measured before/during/after/incl_after/dD:
 #: clean .40/.37/.56/.54/.0012, spikes .40/1.47/1.47/.78/.0032, gyro_spikes .40/25.0/17.5/5.2/.050,
-#: stuck_axis .40/180/37.8/30.4/.135, dropped .40/7.37/.57/.56/.0008, the three magnetic .40/.39/.56/.54/.0012,
+#: stuck_axis .40/9.44/.66/.58/.0009 (recognised after 0.25 s: EKFOptions.gyro_stuck_time),
+#: dropped .40/7.37/.57/.56/.0008, the three magnetic .40/.39/.56/.54/.0012,
 #: heading_jump .40/59.8/.75/.60/.0015, shaking .40/1.67/.84/.77/.0090, taps .40/1.40/2.28/1.01/.0033
 #: (with the EKF's zero-velocity update at rests, EKFOptions.rest_zero_velocity: taps .42/1.72/1.20/.70/.0036,
 #: shaking .42/1.64/.91/.87/.0076, clean .42/.40/.59/.57/.0011)
@@ -154,7 +156,7 @@ GUARDS = {
     "clean": dict(before=1.0, during=1.0, after=1.0, incl_after=0.8, dD=0.005),
     "spikes": dict(before=1.0, during=2.5, after=2.0, incl_after=1.2, dD=0.01),
     "gyro_spikes": dict(before=1.0, during=40.0, after=40.0, incl_after=16.0, dD=0.08),
-    "stuck_axis": dict(before=1.0, after=100.0, incl_after=90.0, dD=0.25),
+    "stuck_axis": dict(before=1.0, during=15.0, after=1.0, incl_after=0.8, dD=0.005),
     "dropped": dict(before=1.0, during=10.0, after=1.0, incl_after=0.8, dD=0.005),
     "magnet": _MAGNETIC, "weak_magnet": _MAGNETIC, "steel": _MAGNETIC,
     "heading_jump": dict(before=1.0, during=62.0, after=1.2, incl_after=0.8, dD=0.005),
@@ -168,8 +170,9 @@ TARGET_D_SIGMA = 3.0
 NOT_MET = {
     "spikes": "15 s after: 1.44 deg against 0.86: the accelerometer's 30 m/s^2 spikes (the field's alone: 0.59, "
               "they are rejected); each widens the velocity prior as vigorous motion would",
-    "gyro_spikes": "15 s after: 17.9 deg (inclination 5.5); D ends 4.9 % off (15.5 sigma of its start)",
-    "stuck_axis": "15 s after: 38 deg (inclination 31): the tilt comes back at about 2 deg/s; D 13.7 % off",
+    "gyro_spikes": "15 s after: 17.9 deg (inclination 5.5); D ends 4.9 % off (15.5 sigma of its start); not "
+                   "taken for faults because real taps make such one-sample excursions: out and back by 4.7 "
+                   "rad/s on BROAD's tapping trial 25, 3.9 on 24 (at most 2.6 on its other trials)",
     "taps": "15 s after: 1.90 deg against 0.86 (inclination 0.84): the one-signed shocks' mean is taken as the "
             "accelerometer's bias (0.10 m/s^2 on z; with the zero-velocity update at the rest after, which pins "
             "it, 1.20 deg)",
@@ -251,7 +254,8 @@ def test_step_agrees_with_run_on_the_fault(runs, name):
 def test_the_filter_sees_the_faults(runs):
     """The flags show what happened: nothing rejected on the clean flight; the magnetometer rejected while a
     magnet or a steel structure disturbs it (and used again after), the 200 uT spikes rejected with their
-    intervals, the field rejected while a stuck or spiking gyro corrupts the heading, and used after a dropout."""
+    intervals, the field rejected while a spiking gyro corrupts the heading, a stuck axis recognised (and the
+    field used meanwhile), and the field used after a dropout."""
     def frac(name, key, window):
         log, res = runs[name][:2]
         return _frac(res, key, _windows(log)[window])
@@ -264,8 +268,12 @@ def test_the_filter_sees_the_faults(runs):
     for name in ("magnet", "weak_magnet", "steel"):
         assert frac(name, "mag_used", 2) > 0.95, name
     assert 0.1 < frac("spikes", "mag_rejected", 1) < 0.5  # about one interval in four holds a spike
-    for name in ("gyro_spikes", "stuck_axis"):
-        assert frac(name, "mag_rejected", 1) > 0.5, name
+    assert frac("gyro_spikes", "mag_rejected", 1) > 0.5
+    # the stuck axis is recognised after gyro_stuck_time (0.25 s = 25 samples) and stays so while it lasts;
+    # the field keeps the heading meanwhile
+    assert runs["stuck_axis"][4].n_updates["gyro_stuck"] == int((B - A) * RATE) - 25
+    assert runs["clean"][4].n_updates["gyro_stuck"] == 0
+    assert frac("stuck_axis", "mag_used", 1) > 0.95
     # a dropout opens the attitude (NoiseConfig.gap_ang_acc): the field after it corrects the heading instead of
     # being taken for a disturbance (measured 1 % of the intervals rejected; more than half without the gap noise)
     assert frac("dropped", "mag_rejected", 1) < 0.05
@@ -281,15 +289,19 @@ def test_the_tilt_never_suffers_from_the_magnetometer(runs):
 
 @pytest.mark.parametrize("mag_mode", ["field", "off"])
 def test_stuck_gyro_axis_other_magnetometer_modes(flight, mag_mode):
-    """The stuck axis with the 3-D field and without a magnetometer: lost while it lasts, but unit quaternions,
-    a finite covariance, and the same inclination 15 s after as in mode heading (measured 61.5 deg in all three
-    modes; bound 90: see the strict xfail of the recovery target)."""
+    """The stuck axis with the 3-D field and without a magnetometer: unit quaternions, a finite covariance, the
+    inclination 15 s after as in mode heading (measured 0.54 and 0.59 deg against 0.58) and D as at its start.
+    With the field the whole attitude comes back (0.57 deg); without one the heading the axis turned while it
+    was stuck is lost for good (measured 152 deg): nothing else in the log sees it."""
     log = _stuck(flight)
     res, err, incl, ekf = _run(log, mag_mode)
     _, during, after = _windows(log)
     assert np.all(np.isfinite(ekf.P)) and np.all(np.isfinite(res["quat"]))
     np.testing.assert_allclose(np.linalg.norm(res["quat"], axis=1), 1.0, atol=1e-12)
-    assert incl[after].max() < 90.0
+    assert incl[after].max() < 0.8
+    assert np.abs(ekf.D - log.meta["true_calibration"].matrix).max() < TARGET_D_SIGMA * np.sqrt(PRIOR)
+    if mag_mode == "field":
+        assert err[after].max() < 1.0
 
 
 # ------------------------------------------------------------------------------------------------ the start
@@ -475,3 +487,89 @@ def test_the_magnet_fits_closed_form_linear_algebra_agrees_with_numpy():
         np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
         assert abs(core._sym3_min_eig(A) - np.linalg.eigvalsh(A)[0]) < 1e-9 * np.abs(A).max()
     assert core._sym3_solve(np.ones((3, 3)), np.ones(3), np.empty(3)) == 0.0
+
+
+# ------------------------------------------------------------------------------------------------ stuck axis
+def test_no_real_log_has_a_stuck_axis():
+    """The repository's real recordings (BROAD cuts and VQF's at 286 Hz, the x-io Fusion example at ~100 Hz, a
+    PX4 log at 250 Hz) never
+    trigger the stuck-axis rule: their outputs repeat a value a few samples at most (1-9), the rule wants 25 s
+    x rate (at least 20)."""
+    from gyrocal.readers import read_log
+    data = os.path.dirname(DATA)
+    paths = [os.path.join(DATA, n) for n in sorted(os.listdir(DATA)) if n.endswith(".hdf5")]
+    paths += [os.path.join(data, "fusion", "sensor_data_head.csv"), os.path.join(data, "vqf", "imu_data.npz"),
+              os.path.join(data, "px4_ulog", "sample_appended_multiple.ulg")]
+    for path in paths:
+        log = read_log(path)
+        ekf = GyroCalEKF(None, rate=log.rate)
+        ekf.run(log)
+        assert ekf.n_updates["gyro_stuck"] == 0, path
+
+
+def test_a_coarse_converter_gets_no_stuck_detection(flight):
+    """A converter quieter than its step reads one value through rests and slow motion: refine turns the rule
+    off for it (:func:`estimator.config.stuck_time_for`, judged on the rest at the start, or without one on the
+    step alone); an output its noise dithers keeps it, a 10 s fault too."""
+    from estimator import noise_from_rest
+    from estimator.config import stuck_time_for
+    assert stuck_time_for(flight.gyro, noise_from_rest(flight)[1]) == 0.25
+    assert stuck_time_for(flight.gyro) == 0.25
+    assert stuck_time_for(_stuck(flight).gyro, noise_from_rest(_stuck(flight))[1]) == 0.25
+    coarse = copy.deepcopy(flight)
+    coarse.gyro = np.round(flight.gyro * 30.0)  # a 10-bit-like converter: one count 1.9 deg/s, its noise 0.15 of it
+    assert stuck_time_for(coarse.gyro, noise_from_rest(coarse)[1]) is None
+    assert stuck_time_for(coarse.gyro) is None
+    fine = copy.deepcopy(flight)
+    fine.gyro = np.round(flight.gyro / 2e-4)  # a 16-bit-like one: its rest noise ~25 counts
+    assert stuck_time_for(fine.gyro, noise_from_rest(fine)[1]) == 0.25
+    assert stuck_time_for(fine.gyro) is None  # without a rest its noise is not known
+
+
+def test_refine_says_an_axis_is_stuck(flight, tmp_path, capsys):
+    from gyrocal.cli import main
+    import json
+    import re
+
+    from gyrocal.csvlog import write_csv
+    path = tmp_path / "stuck.csv"
+    write_csv(_stuck(flight), path)
+    out = tmp_path / "cal2.json"
+    assert main(["refine", str(path), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    found = re.search(r"a gyro axis repeated one value exactly while the others changed \((\d+) samples, after "
+                      r"0\.25 s of it: a stuck channel\): its rate was taken as unknown there, and those intervals "
+                      r"do not change D or b", err)
+    assert found and 960 <= int(found.group(1)) <= 975  # the CSV's rounding of the fault's first samples
+    diag = json.loads(out.read_text())["gyro"]["diagnostics"]
+    assert diag["n_gyro_stuck"] == int(found.group(1)) and diag["gyro_stuck_time"] == 0.25
+
+
+def test_the_smoother_reads_a_stuck_axis_as_the_ekf_does(runs):
+    """The batch smoother applies the EKF's rule (:func:`estimator.core.stuck_mask`, with the repeats before
+    it could tell): the stuck samples read as zero rate and their rotation unknown.  Measured: 15 s after the
+    fault 0.35 deg (clean 0.33), D 0.0007 off; with the rule off (``gyro_stuck_time=None``) 121 deg and D 55 %
+    off."""
+    from estimator import EKFOptions
+    from estimator.smoother import smooth
+    log = runs["stuck_axis"][0]
+    truth = log.meta["true_calibration"]
+    start = GyroCalibration(truth.matrix, truth.bias, np.diag([PRIOR] * 12))
+    res = smooth(log, start, attitude_init="ekf", options=EKFOptions(mag_ref=tuple(MAG_REF)), mag_field_ned=MAG_REF)
+    err, _ = attitude_errors(res.quat, log.truth["quat"])
+    assert err[_windows(log)[2]].max() < 0.6
+    assert np.abs(res.calibration.matrix - truth.matrix).max() < TARGET_D_SIGMA * np.sqrt(PRIOR)
+
+
+def test_the_stuck_mask_marks_the_whole_run():
+    """The smoother's mask: a y axis frozen for 100 samples at 100 Hz (rule: 25 repeats) is marked from its
+    second sample (the first is a real reading) to its last; x and z, which change, never; a row held on all
+    three axes neither counts nor breaks the run."""
+    from estimator.core import stuck_mask, stuck_samples
+    rng = np.random.default_rng(0)
+    g = rng.normal(0, 0.01, (300, 3))
+    g[100:200, 1] = g[100, 1]
+    g[150] = g[149]  # a logger's held row inside the run
+    m = stuck_mask(g, stuck_samples(0.25, 100.0), np.full(3, -1e300), np.full(3, 1e300))
+    assert not m[:, [0, 2]].any()
+    np.testing.assert_array_equal(np.flatnonzero(m[:, 1]), np.arange(101, 200))

@@ -31,10 +31,10 @@ def clipped():
     return log, truth
 
 
-def _run(log, rails):
+def _run(log, rails, stuck_time=0.25):
     noise, rest = noise_from_rest(log)
     start = GyroCalibration(np.eye(3), np.asarray(rest["gyro_mean"]), factory_prior(np.eye(3)))
-    ekf = GyroCalEKF(start, noise, rate=log.rate, gyro_rails=rails)
+    ekf = GyroCalEKF(start, noise, rate=log.rate, gyro_rails=rails, gyro_stuck_time=stuck_time)
     res = ekf.run(log)
     total = attitude_errors(res["quat"], log.truth["quat"], log.t > 10.0)[0]
     return ekf, total
@@ -55,7 +55,9 @@ def test_clipped_intervals_do_not_move_D(clipped):
     assert np.linalg.norm(ekf.calibration.matrix - truth.matrix) < d0
     assert total < 15.0, total
     assert ekf.n_updates["gyro_clipped"] > 0.1 * len(log.t)
-    blind, blind_total = _run(log, None)  # the failure the rails remove
+    # the failure the rails remove (without the stuck-axis rule, which takes a long run at the rail for a stuck
+    # axis, zero rate and unknown: D 0.028 off, but 68 deg, where the rails give 10)
+    blind, blind_total = _run(log, None, stuck_time=None)
     assert np.linalg.norm(blind.calibration.matrix - truth.matrix) > 2 * d0 and blind_total > 2 * total
 
 

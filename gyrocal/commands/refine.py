@@ -121,7 +121,7 @@ def run(args):
     import numpy as np
 
     from estimator import PROFILES, GyroCalEKF, noise_from_rest
-    from estimator.config import NOMINAL_CROSS_STD, NOMINAL_SCALE_STD, factory_prior
+    from estimator.config import NOMINAL_CROSS_STD, NOMINAL_SCALE_STD, factory_prior, stuck_time_for
     from initcal.errors import InputError, UnobservableError
     from initcal.model import PARAMETER_NAMES, GyroCalibration
 
@@ -218,7 +218,8 @@ def run(args):
               "unknown there, and those intervals do not change D or b", file=sys.stderr)
     ekf_options = dict(update_rate=args.update_rate, mag_mode=args.mag if mag is not None else "off",
                        mag_ref=tuple(_parse_ref(args.mag_ref)) if args.mag_ref else None,
-                       declination=getattr(args, "declination", None), gyro_rails=rails)
+                       declination=getattr(args, "declination", None), gyro_rails=rails,
+                       gyro_stuck_time=stuck_time_for(log.gyro, rest))
     if log.has_vel:
         _check_aid_frame(args, log, start, noise, ekf_options)
     ekf = GyroCalEKF(start, noise, rate=log.rate, **ekf_options)
@@ -226,6 +227,11 @@ def run(args):
     if not res["acc_used"].any():
         raise UnobservableError(f"{args.log}: no accelerometer update: the log is shorter than one update "
                                 f"interval after the start-up", parameters=[], reasons=["too short"])
+    if ekf.n_updates["gyro_stuck"] and not args.quiet:
+        print(f"gyrocal: note: {args.log}: a gyro axis repeated one value exactly while the others changed "
+              f"({ekf.n_updates['gyro_stuck']} samples, after {ekf.options.gyro_stuck_time} s of it: a stuck "
+              f"channel): its rate was taken as unknown there, and those intervals do not change D or b",
+              file=sys.stderr)
     cal = ekf.calibration
     start_std = GyroCalEKF(start, noise).calibration.std
     shrink = cal.std / start_std
@@ -238,6 +244,8 @@ def run(args):
         "rest_at_start_s": rest.get("rest_s", 0.0),
         "acc_updates_downweighted": counts["acc_downweighted"],
         "mag_mode": ekf.options.mag_mode,
+        # s, the stuck-axis detection's time (None: off, the output repeats too often in ordinary motion)
+        "gyro_stuck_time": ekf.options.gyro_stuck_time,
         "mag_ref_ned": None if ekf.mag_ref is None else ekf.mag_ref.tolist(),
         "start": start.method,
         "acc_norm_error": acc_norm,
