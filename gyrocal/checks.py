@@ -7,6 +7,8 @@ answer, so ``gyrocal calibrate`` runs these before it segments the log and raise
 * :func:`check_saturation`: a gyro axis that sits at its own largest (or smallest) value, flat or with a
   little noise, for many samples (or flat at an integer converter's end) has hit its full-scale range; the
   rotation rate there is unknown.
+* :func:`check_stuck_axis`: a gyro axis that repeats one value exactly while the others change (the
+  filter's stuck-axis rule): a frozen channel; the rotation rate there is unknown.
 * :func:`check_sample_and_hold`: rows that repeat the previous IMU sample on every axis while the sensor
   turns: a slower IMU written on a faster time line.
 * :func:`check_gyro_unit`: a gyro said to be in rad/s whose rates exceed ~35 rad/s (2000 deg/s, the top
@@ -121,6 +123,43 @@ def check_saturation(log: ImuLog, min_run=3, many_s=0.2, spike=10.0):
             continue
         raise InputError(f"{src}: gyro axis {rail['axis']} is saturated: {rail['what']}; the rotation rate there is "
                          "unknown. Repeat the rotations more slowly, or set the gyro to a larger full-scale range")
+
+
+def check_stuck_axis(log: ImuLog):
+    """Raise :class:`InputError` if a gyro axis is stuck: its output repeats one value exactly, sample after
+    sample, while another axis's changes, for longer than ``EKFOptions.gyro_stuck_time`` (the filter's rule,
+    :func:`estimator.core.stuck_mask`; off where the log's noise does not dither its output,
+    :func:`estimator.config.stuck_time_for`).  A stuck run that lies wholly before the first rest window or
+    after the last only adds a line to ``log.meta["check_warnings"]``, as a clipped one does."""
+    from estimator import noise_from_rest
+    from estimator.config import stuck_time_for
+    from estimator.core import stuck_mask, stuck_samples
+
+    gyro = np.ascontiguousarray(log.gyro, dtype=float)
+    seconds = stuck_time_for(gyro, noise_from_rest(log)[1])
+    n = stuck_samples(seconds, log.mean_rate if np.isfinite(log.mean_rate) else log.rate)
+    if n <= 0 or len(gyro) <= n:
+        return
+    mask = stuck_mask(gyro, n, np.full(3, -np.inf), np.full(3, np.inf))
+    if not mask.any():
+        return
+    src = log.meta.get("source", "log")
+    used = _calibration_span(log)
+    unit = log.units.get("gyro", "rad/s")
+    for k, name in enumerate("xyz"):
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], mask[:, k].astype(np.int8), [0]])))
+        runs = list(zip(edges[::2] - 1, edges[1::2] - 1))  # from the last real reading to the run's end
+        if not runs:
+            continue
+        what = (f"it repeats one value exactly while the other axes change, {len(runs)} time(s), the first "
+                f"{gyro[runs[0][0], k]:.6g} {unit} from {where(log, runs[0][0])} to {where(log, runs[0][1])}")
+        if all(b < used[0] or a > used[1] for a, b in runs):
+            log.meta.setdefault("check_warnings", []).append(
+                f"{src}: gyro axis {name} is stuck: {what}; outside the calibration (before the first or after the "
+                f"last rest window): ignored")
+            continue
+        raise InputError(f"{src}: gyro axis {name} is stuck: {what}; the rotation rate there is unknown. Check "
+                         f"the sensor (a frozen channel, a bus that repeats a register) and record the session again")
 
 
 def saturation_rails(log: ImuLog, min_run=3, many_s=0.2, spike=10.0):
@@ -586,8 +625,10 @@ def velocity_aid_frame(t, quat, acc, vel, gravity=9.80665, noise=0.1, horizontal
 
 
 def check_calibration_log(log: ImuLog, gyro_unit="rad/s"):
-    """All checks of this module, in order (saturation first: a clipped log can also look mis-scaled)."""
+    """All checks of this module, in order (saturation first: a clipped log can also look mis-scaled; a rail
+    repeats its value too, and is the clearer message)."""
     check_saturation(log)
+    check_stuck_axis(log)
     check_sample_and_hold(log)
     check_gyro_unit(log, gyro_unit)
 

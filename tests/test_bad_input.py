@@ -143,6 +143,14 @@ def _noisy_rail(log, _):
     return log
 
 
+def _stuck(good, _):
+    """The z axis frozen for 1 s (100 samples) at the start of the first rotation while x and y turn."""
+    log = copy.deepcopy(good)
+    k = int(np.argmax(np.linalg.norm(log.gyro, axis=1) > 0.5))
+    log.gyro[k:k + 100, 2] = log.gyro[k, 2]
+    return log
+
+
 def _held(log, _):
     """A 55 Hz IMU written on a 166 Hz time line: each row repeats the latest IMU sample until the next one."""
     log = _session(sim.paper_protocol(n_rotations=24, rate=166.0))
@@ -208,6 +216,11 @@ CATALOGUE = [
          lambda g, L: _session(sim.paper_protocol(n_rotations=24, n_attitudes=1)), 3,
          [r"^gyrocal: cannot calibrate: the motion does not determine the calibration",
           r"turn about only 2 independent body axis direction\(s\): the matrix needs rotations about all three"]),
+    Case("stuck_axis", "a gyro axis stuck for 1 s during a rotation", _stuck, 2,
+         [r"gyro axis z is stuck: it repeats one value exactly while the other axes change, 1 time\(s\), the first "
+          r"-?[\d.e-]+ rad/s from row \d+ \(t = [\d.]+ s\) to row \d+ \(t = [\d.]+ s\); the rotation rate there is "
+          r"unknown\. Check the sensor \(a frozen channel, a bus that repeats a register\) and record the session "
+          r"again$"]),
     Case("noisy_rail", "saturated gyro, not exactly flat (clipped near 2 rad/s with noise)", _noisy_rail, 2,
          [r"gyro axis x is saturated: \d+ samples in \d+ run\(s\) sit at -2 \+- 0\.0029 rad/s, within "
           r"0\.015 rad/s of its extreme value -2\.007\d* rad/s \(the longest from row \d+ \(t = [\d.]+ s\) to row "

@@ -6,7 +6,8 @@
 * error hints name command-line options, never Python arguments;
 * no false alarm of the saturation check on 10-bit, 1-count-quantised hand-held sessions (short flat peaks far
   from the rails), and a flat top at a converter's end is still a rail;
-* the printed sample rate is the mean rate.
+* the printed sample rate is the mean rate;
+* a gyro axis stuck inside a calibration session is refused (the filter's stuck-axis rule).
 """
 from pathlib import Path
 
@@ -152,3 +153,35 @@ def test_printed_rate_is_the_mean_rate():
     log = ImuLog(t, np.zeros((len(t), 3)), np.tile([0.0, 0.0, 9.8], (len(t), 1)))
     assert log.rate == pytest.approx(100.0)
     assert log.mean_rate == pytest.approx((len(t) - 1) / t[-1]) and log.mean_rate == pytest.approx(1000 / 11)
+
+
+def _session(seed=0):
+    """A simulated 24-rotation hand-held calibration session, gyro in rad/s (noise 5e-3 rad/s)."""
+    return sim.simulate_imu(sim.handheld_protocol(n_rotations=24, duration=1.5, rng=seed),
+                            sim.GyroModel(GyroCalibration.identity(), noise_std=5e-3),
+                            sim.AccelModel(noise_std=5e-3 * G), rng=seed)
+
+
+def test_a_stuck_gyro_axis_in_a_session_is_refused():
+    """An axis frozen for 1 s inside the rotations (the filter's rule, 0.25 s of exact repeats while the others
+    change) is refused with where it happened; one frozen after the last rest window only warns; a clean session and a
+    10-bit one (its rest noise below one count: the rule is off) pass."""
+    from gyrocal.checks import check_stuck_axis
+    clean = _session()
+    check_stuck_axis(clean)
+    assert not clean.meta.get("check_warnings")
+    log = _session()
+    k = int(np.argmax(np.linalg.norm(log.gyro, axis=1) > 0.5))  # the first rotation's start
+    log.gyro[k:k + 100, 2] = log.gyro[k, 2]
+    with pytest.raises(InputError, match=rf"gyro axis z is stuck: it repeats one value exactly while the other axes "
+                                         rf"change, 1 time\(s\), the first -?[\d.e-]+ rad/s from sample {k} \(t = "
+                                         rf"[\d.]+ s\) to sample {k + 99} \(t = [\d.]+ s\); the rotation rate there "
+                                         rf"is unknown\. Check the sensor"):
+        check_stuck_axis(log)
+    full = _session()
+    moving = np.flatnonzero(np.linalg.norm(full.gyro, axis=1) > 0.5)
+    late = full.slice(0, int(moving[-1]) - 20)  # ends inside the last rotation, after the last rest window
+    late.gyro[-60:, 0] = late.gyro[-61, 0]
+    check_stuck_axis(late)
+    assert any("gyro axis x is stuck" in w and "outside the calibration" in w for w in late.meta["check_warnings"])
+    check_stuck_axis(_ten_bit(0, 30.0))
