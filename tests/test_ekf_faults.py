@@ -175,7 +175,8 @@ NOT_MET = {
                    "rad/s on BROAD's tapping trial 25, 3.9 on 24 (at most 2.6 on its other trials)",
     "taps": "15 s after: 1.90 deg against 0.86 (inclination 0.84): the one-signed shocks' mean is taken as the "
             "accelerometer's bias (0.10 m/s^2 on z; with the zero-velocity update at the rest after, which pins "
-            "it, 1.20 deg)",
+            "it, 1.20 deg); these taps have no rebound: each adds 0.8 m/s that the trajectory never makes, a "
+            "1.6 m/s^2 mean error of the accelerometer over the 10 s",
 }
 
 
