@@ -289,7 +289,8 @@ class EKFOptions:
         samples).  A sensor whose noise dithers its output repeats a value a few samples at most (1-9 on the
         real logs of ``tests/data``); a converter quieter than its step repeats one through rests and slow
         motion, so ``gyrocal refine`` sets None (no detection) for a log whose rest noise is below its step
-        (:func:`estimator.config.stuck_time_for`).  None: no detection.
+        (:func:`estimator.config.stuck_time_for`; left on, BROAD's 22 public trials re-read by a 10-bit converter
+        would have at most 1 % of their samples marked, trials 27 and 36).  None: no detection.
     """
 
     update_rate: float = 10.0
