@@ -37,8 +37,11 @@ SUMMARY_COLUMNS = (
     + ["n_samples", "n_acc", "n_acc_downweighted", "n_mag", "n_mag_rejected", "n_rest"]
     + [f"std_ratio_{n}" for n in PARAMETER_NAMES]
     + ["cal_json", "att_csv", "reused", "wall_s"]
+    # the gyro's own faults, samples (appended: columns keep their positions)
+    + ["n_gyro_clipped", "n_gyro_stuck"]
 )
-_INT_COLUMNS = {"status", "n_samples", "n_acc", "n_acc_downweighted", "n_mag", "n_mag_rejected", "n_rest"}
+_INT_COLUMNS = {"status", "n_samples", "n_acc", "n_acc_downweighted", "n_mag", "n_mag_rejected", "n_rest",
+                "n_gyro_clipped", "n_gyro_stuck"}
 _TEXT_COLUMNS = {"vehicle", "log_id", "log", "start", "message", "method", "unit", "cal_json", "att_csv"}
 MANIFEST = "manifest.jsonl"
 ATT_HEADER = "t,qw,qx,qy,qz"
@@ -221,7 +224,8 @@ def _fill_calibration(row, cal):
         row[f"std_ratio_{n}"] = None if ratio[k] is None else float(ratio[k])
     row.update(method=g.get("method"), unit=g.get("unit"))
     for col, key in (("n_samples", "n_samples"), ("n_acc", "n_acc"), ("n_acc_downweighted", "n_acc_downweighted"),
-                     ("n_mag", "n_mag"), ("n_mag_rejected", "n_mag_rejected"), ("n_rest", "n_rest")):
+                     ("n_mag", "n_mag"), ("n_mag_rejected", "n_mag_rejected"), ("n_rest", "n_rest"),
+                     ("n_gyro_clipped", "n_gyro_clipped"), ("n_gyro_stuck", "n_gyro_stuck")):
         if diag_.get(key) is not None:
             row[col] = int(diag_[key])
 
