@@ -337,7 +337,6 @@ def check_gyro_unit(log: ImuLog, given="rad/s"):
     if log.units.get("gyro", "rad/s") != "rad/s" or given not in ("rad/s", "deg/s"):
         return
     src = log.meta.get("source", "log")
-    other = "deg/s" if given == "rad/s" else "rad/s"
     speed = np.linalg.norm(log.gyro, axis=1)
     peak = float(np.percentile(speed, 99.5)) if len(speed) else 0.0
     quiet = float(np.percentile(speed, 10)) if len(speed) else 0.0

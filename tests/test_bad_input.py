@@ -16,8 +16,6 @@ from __future__ import annotations
 import copy
 import hashlib
 import io
-import json
-import os
 import re
 import subprocess
 import sys
@@ -28,7 +26,7 @@ import pytest
 
 import sim
 from gyrocal import cli
-from gyrocal.csvlog import read_csv, write_csv
+from gyrocal.csvlog import write_csv
 from initcal import GyroCalibration
 from initcal import quaternion as qt
 from initcal.units import DEG, G
