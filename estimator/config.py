@@ -286,8 +286,8 @@ class EKFOptions:
         least 20 samples), each time while another axis's output changes, is stuck (a frozen channel, a bus
         that repeats one register): its rate is then taken as zero and unknown (``NoiseConfig.stuck_rate_std``),
         its intervals change neither D nor b, until it changes again (CAL2.json's ``n_gyro_stuck`` counts the
-        samples).  A sensor whose noise dithers its output repeats a value a few samples at most (1-9 on the
-        real logs of ``tests/data``); a converter quieter than its step repeats one through rests and slow
+        samples).  A sensor whose noise dithers its output repeats a value a few samples at most (runs of 1-9
+        on BROAD, the x-io Fusion, VQF, PX4 and Xsens logs); a converter quieter than its step repeats one through rests and slow
         motion, so ``gyrocal refine`` sets None (no detection) for a log whose rest noise is below its step
         (:func:`estimator.config.stuck_time_for`; left on, BROAD's 22 public trials re-read by a 10-bit converter
         would have at most 1 % of their samples marked, trials 27 and 36).  None: no detection.

@@ -332,8 +332,9 @@ def _stuck_axes(s, p, u0, u1, u2):
 
 def stuck_samples(seconds, rate):
     """``stuck_n`` (repeats) from ``EKFOptions.gyro_stuck_time`` (s; None: 0, no detection) at ``rate`` Hz:
-    never fewer than 20 (a dithered output's longest runs of exact repeats on the real logs of ``tests/data``:
-    1-9 samples)."""
+    never fewer than 20 (a dithered output's longest runs of exact repeats on real logs: 1-9 samples on BROAD,
+    the x-io Fusion, VQF, PX4 and Xsens logs; 11 on the imucal Ferraris session, whose output its noise does not
+    dither and on which ``refine`` turns the rule off)."""
     return 0.0 if seconds is None else float(max(20, math.ceil(seconds * rate)))
 
 

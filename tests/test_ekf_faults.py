@@ -494,7 +494,7 @@ def test_the_magnet_fits_closed_form_linear_algebra_agrees_with_numpy():
 def test_no_real_log_has_a_stuck_axis():
     """The repository's real recordings (BROAD cuts and VQF's at 286 Hz, the x-io Fusion example at ~100 Hz, a
     PX4 log at 250 Hz) never
-    trigger the stuck-axis rule: their outputs repeat a value a few samples at most (1-9), the rule wants 25 s
+    trigger the stuck-axis rule: their outputs repeat a value a few samples at most (1-9), the rule wants 0.25 s
     x rate (at least 20)."""
     from gyrocal.readers import read_log
     data = os.path.dirname(DATA)
