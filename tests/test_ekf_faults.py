@@ -145,12 +145,12 @@ SCENARIOS = {"clean": lambda f: f, "spikes": _spikes, "gyro_spikes": _gyro_spike
              "heading_jump": _heading_jump, "shaking": _shaking, "taps": _taps}
 
 #: bounds the filter meets (deg; dD: max |D - D_true| at the end); measured before/during/after/incl_after/dD:
-#: clean .40/.37/.56/.54/.0012, spikes .40/1.47/1.47/.78/.0032, gyro_spikes .40/25.0/17.5/5.2/.050,
+#: clean .40/.38/.56/.54/.0009, spikes .40/1.45/1.44/.84/.0035, gyro_spikes .40/24.9/17.9/5.5/.049,
 #: stuck_axis .40/9.44/.66/.58/.0009 (recognised after 0.25 s: EKFOptions.gyro_stuck_time),
-#: dropped .40/7.37/.57/.56/.0008, the three magnetic .40/.39/.56/.54/.0012,
-#: heading_jump .40/59.8/.75/.60/.0015, shaking .40/1.67/.84/.77/.0090, taps .40/1.40/2.28/1.01/.0033
-#: (with the EKF's zero-velocity update at rests, EKFOptions.rest_zero_velocity: taps .42/1.72/1.20/.70/.0036,
-#: shaking .42/1.64/.91/.87/.0076, clean .42/.40/.59/.57/.0011)
+#: dropped .40/7.36/.55/.55/.0007, the three magnetic .40/.40/.56-.57/.54/.0009,
+#: heading_jump .40/59.8/.77/.61/.0015, shaking .40/1.65/.75/.65/.0084, taps .40/1.25/1.90/.84/.0035
+#: (with the EKF's zero-velocity update at rests, EKFOptions.rest_zero_velocity: taps .42/1.72/1.17/.75/.0036,
+#: shaking .42/1.61/.78/.70/.0075, clean .42/.41/.59/.57/.0009)
 _MAGNETIC = dict(before=1.0, during=1.0, after=1.0, incl_after=0.8, dD=0.005)
 GUARDS = {
     "clean": dict(before=1.0, during=1.0, after=1.0, incl_after=0.8, dD=0.005),
@@ -169,13 +169,14 @@ TARGET_MARGIN = 0.3
 TARGET_D_SIGMA = 3.0
 NOT_MET = {
     "spikes": "15 s after: 1.44 deg against 0.86: the accelerometer's 30 m/s^2 spikes (the field's alone: 0.59, "
-              "they are rejected); each widens the velocity prior as vigorous motion would",
+              "they are rejected); each is a 0.3 m/s velocity step, which the velocity prior takes for motion (the "
+              "interval's NIS at most 10 for 3 dof, inside the gate) and which widens it as vigorous motion would",
     "gyro_spikes": "15 s after: 17.9 deg (inclination 5.5); D ends 4.9 % off (15.5 sigma of its start); not "
                    "taken for faults because real taps make such one-sample excursions: out and back by 4.7 "
                    "rad/s on BROAD's tapping trial 25, 3.9 on 24 (at most 2.6 on its other trials)",
     "taps": "15 s after: 1.90 deg against 0.86 (inclination 0.84): the one-signed shocks' mean is taken as the "
             "accelerometer's bias (0.10 m/s^2 on z; with the zero-velocity update at the rest after, which pins "
-            "it, 1.20 deg); these taps have no rebound: each adds 0.8 m/s that the trajectory never makes, a "
+            "it, 1.17 deg); these taps have no rebound: each adds 0.8 m/s that the trajectory never makes, a "
             "1.6 m/s^2 mean error of the accelerometer over the 10 s",
 }
 
