@@ -22,7 +22,8 @@ class NoiseConfig:
     """Process and measurement noise of the attitude + velocity + gyro-calibration model (:mod:`estimator.core`).
 
     gyro_noise: gyro white noise density, gyro output unit/sqrt(Hz) (rad/s/sqrt(Hz) for a rad/s gyro);
-    matrix_rw: random-walk density of each entry of D, 1/sqrt(s) (0: D constant);
+    matrix_rw: random-walk density of each entry of D, D's unit (output unit per rad/s)/sqrt(s) (0: D constant;
+        the presets' values are for a rad/s gyro, where it is a share of the scale: see :meth:`for_gyro_scale`);
     bias_rw: random-walk density of b, output unit/sqrt(s) (the presets' values are for a rad/s gyro: see
         :meth:`for_gyro_scale`);
     acc_noise: accelerometer white noise, std per sample, m/s^2;
@@ -187,15 +188,16 @@ class NoiseConfig:
 
     def for_gyro_scale(self, scale):
         """This configuration for a gyro whose output is ``scale`` output units per rad/s (D's scale: 1 for
-        rad/s, 57.3 for deg/s, the datasheet's counts per rad/s for a converter's counts): the two knobs given
-        in the output unit, ``gyro_noise`` and ``bias_rw``, times ``scale``.  The presets' values are for a
-        rad/s gyro; a log's own rest (:func:`noise_from_rest`) measures ``gyro_noise`` in its unit anyway, but
-        the bias random walk cannot be measured on it, and unscaled it would hold a counts gyro's bias ~200x
-        stiffer than a rad/s one's."""
+        rad/s, 57.3 for deg/s, the datasheet's counts per rad/s for a converter's counts): the three knobs given
+        in the output unit, ``gyro_noise``, ``bias_rw`` and ``matrix_rw`` (D's drift), times ``scale``.  The
+        presets' values are for a rad/s gyro; a log's own rest (:func:`noise_from_rest`) measures ``gyro_noise``
+        in its unit anyway, but the random walks cannot be measured on it, and unscaled they would hold a counts
+        gyro's bias and D ~30-200x stiffer, relative to its scale, than a rad/s one's."""
         scale = float(scale)
         if not (scale > 0 and math.isfinite(scale)):
             raise ValueError(f"the gyro's scale must be a positive number of output units per rad/s, got {scale}")
-        return replace(self, gyro_noise=self.gyro_noise * scale, bias_rw=self.bias_rw * scale)
+        return replace(self, gyro_noise=self.gyro_noise * scale, bias_rw=self.bias_rw * scale,
+                       matrix_rw=self.matrix_rw * scale)
 
     def to_dict(self):
         return asdict(self)

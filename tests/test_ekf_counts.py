@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 
+from estimator import NoiseConfig
 from gyrocal.cli import main
 from gyrocal.csvlog import write_csv
 from initcal.model import GyroCalibration
@@ -95,3 +96,17 @@ def test_resolution_and_the_rest_quantisation_are_measured():
         assert info["gyro_resolution"] == [1.0, 1.0, 1.0]
         assert abs(cfg.rest_quant_std - expect) < 0.01, (noise, cfg.rest_quant_std)
         assert cfg.gyro_noise * 10.0 >= 1 / np.sqrt(12) - 1e-9  # never below the step's own noise
+
+
+def test_the_output_unit_knobs_follow_the_gyro_scale():
+    """NoiseConfig.for_gyro_scale: the knobs in the gyro's output unit (its white noise, the bias's and D's
+    random walks) scale with it, so a counts or deg/s gyro is held as loosely, relative to its scale, as a rad/s
+    one; the others (accelerometer, magnetometer, velocity, unitless) do not."""
+    base = NoiseConfig()
+    c = base.for_gyro_scale(30.0)
+    assert (c.gyro_noise, c.bias_rw, c.matrix_rw) == pytest.approx((30 * base.gyro_noise, 30 * base.bias_rw,
+                                                                    30 * base.matrix_rw), rel=1e-15)
+    same = {k: v for k, v in base.to_dict().items() if k not in ("gyro_noise", "bias_rw", "matrix_rw")}
+    assert {k: c.to_dict()[k] for k in same} == same
+    with pytest.raises(ValueError, match="the gyro's scale must be a positive number of output units per rad/s, got 0.0"):
+        base.for_gyro_scale(0)
