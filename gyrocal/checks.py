@@ -112,17 +112,23 @@ def check_saturation(log: ImuLog, min_run=3, many_s=0.2, spike=10.0):
     quantisation makes (3 samples at a level far from the rails), or the samples near the top of smooth,
     repeated rate peaks.  Units: the gyro as stored (rad/s or counts); ``many_s`` in s.
     """
-    src = log.meta.get("source", "log")
     used = _calibration_span(log) if len(log.gyro) >= min_run else (0, 0)
     for rail in _clipped_levels(log, min_run, many_s, spike):
-        runs = rail["runs"]
-        if all(b < used[0] or a > used[1] for a, b in runs):
-            log.meta.setdefault("check_warnings", []).append(
-                f"{src}: gyro axis {rail['axis']} is saturated: {rail['what']}; outside the calibration (before the "
-                f"first or after the last rest window, {where(log, used[0])} to {where(log, used[1])}): ignored")
-            continue
-        raise InputError(f"{src}: gyro axis {rail['axis']} is saturated: {rail['what']}; the rotation rate there is "
-                         "unknown. Repeat the rotations more slowly, or set the gyro to a larger full-scale range")
+        _refuse_unless_outside(log, used, rail["runs"], f"gyro axis {rail['axis']} is saturated: {rail['what']}",
+                               "Repeat the rotations more slowly, or set the gyro to a larger full-scale range")
+
+
+def _refuse_unless_outside(log, used, runs, fault, advice):
+    """Raise :class:`InputError` ``"{source}: {fault}; the rotation rate there is unknown. {advice}"``, unless
+    every run ``(first, last)`` (samples) lies outside ``used``, the calibration's span: then only a line in
+    ``log.meta["check_warnings"]``."""
+    src = log.meta.get("source", "log")
+    if all(b < used[0] or a > used[1] for a, b in runs):
+        log.meta.setdefault("check_warnings", []).append(
+            f"{src}: {fault}; outside the calibration (before the first or after the last rest window, "
+            f"{where(log, used[0])} to {where(log, used[1])}): ignored")
+        return
+    raise InputError(f"{src}: {fault}; the rotation rate there is unknown. {advice}")
 
 
 def check_stuck_axis(log: ImuLog):
@@ -143,7 +149,6 @@ def check_stuck_axis(log: ImuLog):
     mask = stuck_mask(gyro, n, np.full(3, -np.inf), np.full(3, np.inf))
     if not mask.any():
         return
-    src = log.meta.get("source", "log")
     used = _calibration_span(log)
     unit = log.units.get("gyro", "rad/s")
     for k, name in enumerate("xyz"):
@@ -153,13 +158,8 @@ def check_stuck_axis(log: ImuLog):
             continue
         what = (f"it repeats one value exactly while the other axes change, {len(runs)} time(s), the first "
                 f"{gyro[runs[0][0], k]:.6g} {unit} from {where(log, runs[0][0])} to {where(log, runs[0][1])}")
-        if all(b < used[0] or a > used[1] for a, b in runs):
-            log.meta.setdefault("check_warnings", []).append(
-                f"{src}: gyro axis {name} is stuck: {what}; outside the calibration (before the first or after the "
-                f"last rest window): ignored")
-            continue
-        raise InputError(f"{src}: gyro axis {name} is stuck: {what}; the rotation rate there is unknown. Check "
-                         f"the sensor (a frozen channel, a bus that repeats a register) and record the session again")
+        _refuse_unless_outside(log, used, runs, f"gyro axis {name} is stuck: {what}", "Check the sensor (a frozen "
+                               "channel, a bus that repeats a register) and record the session again")
 
 
 def saturation_rails(log: ImuLog, min_run=3, many_s=0.2, spike=10.0):
