@@ -407,8 +407,10 @@ def stuck_time_for(gyro, rest_info=None):
     0.8-0.9, BROAD's gyro read by a 10-bit converter 1/6: off); without one, only for an output whose step is
     floating-point rounding (below 1e-6 of its largest value)."""
     g = np.asarray(gyro, dtype=float)
-    step = resolution(g)
-    rest_std = (rest_info or {}).get("gyro_rest_std")
+    info = rest_info or {}
+    # the step noise_from_rest found in the same log, else found here
+    step = np.asarray(info["gyro_resolution"], dtype=float) if "gyro_resolution" in info else resolution(g)
+    rest_std = info.get("gyro_rest_std")
     if rest_std is not None:
         with np.errstate(divide="ignore", invalid="ignore"):
             dither = np.where(step > 0, np.asarray(rest_std, dtype=float) / np.where(step > 0, step, 1.0), np.inf)

@@ -363,6 +363,21 @@ def stuck_mask(gyro, n, lo, hi):
 
 
 @njit(cache=_CACHE)
+def _column_norm(A, i):
+    """|A[:, i]| of a 3x3 ``A``."""
+    return math.sqrt(A[0, i] * A[0, i] + A[1, i] * A[1, i] + A[2, i] * A[2, i])
+
+
+@njit(cache=_CACHE)
+def _add_column_noise(Qa, A, i, v):
+    """``Qa += v A[:, i] A[:, i]^T`` (Qa the interval's attitude noise, 9 row-major): an unknown error ``v``
+    (variance, gyro output unit^2) on the raw axis ``i``, turned into a rotation by ``A = dt R M``."""
+    for r in range(3):
+        for c in range(3):
+            Qa[r * 3 + c] += v * A[r, i] * A[c, i]
+
+
+@njit(cache=_CACHE)
 def predict(s, p, u0, u1, u2, dt):
     """Propagate the attitude over one gyro sample and accumulate the interval's transition and noise.
 
@@ -424,12 +439,8 @@ def predict(s, p, u0, u1, u2, dt):
                 k = s[O_sat_run + i]
                 sig = p[P_sat_excess] * abs(ui - b[i])
                 # one sample's hidden rotation, rad: A's column carries dt and the output unit's scale (M)
-                one = sig * math.sqrt(A[0, i] * A[0, i] + A[1, i] * A[1, i] + A[2, i] * A[2, i])
-                if one * k < 0.5:
-                    v = sig * sig * (2.0 * k - 1.0)
-                    for r in range(3):
-                        for c in range(3):
-                            Qa[r * 3 + c] += v * A[r, i] * A[c, i]
+                if sig * _column_norm(A, i) * k < 0.5:
+                    _add_column_noise(Qa, A, i, sig * sig * (2.0 * k - 1.0))
             else:
                 s[O_sat_run + i] = 0.0
         if clipped:
@@ -449,12 +460,9 @@ def predict(s, p, u0, u1, u2, dt):
                     k0 = s[O_stuck_iv + i]
                     k1 = k0 + (p[P_stuck_n] if first and s[O_stuck_run + i] == p[P_stuck_n] else 1.0)
                     s[O_stuck_iv + i] = k1
-                    na = math.sqrt(A[0, i] * A[0, i] + A[1, i] * A[1, i] + A[2, i] * A[2, i])
+                    na = _column_norm(A, i)
                     if na > 0.0 and one * k1 < 0.5:
-                        v = one * one * (k1 * k1 - k0 * k0) / (na * na)
-                        for r in range(3):
-                            for c in range(3):
-                                Qa[r * 3 + c] += v * A[r, i] * A[c, i]
+                        _add_column_noise(Qa, A, i, one * one * (k1 * k1 - k0 * k0) / (na * na))
         # a gap in the samples: the rate over it is held, and the rotation it hides is uncertain in every
         # direction (world frame)
         sg = gap_rotation_std(dt, p[P_nominal_dt], p[P_gap_ang_acc])

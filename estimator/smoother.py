@@ -293,12 +293,14 @@ class _Grid:
         np.add.at(gap_var, np.minimum(np.searchsorted(knots, gaps, side="right") - 1, K - 2),
                   [gap_rotation_std(float(step_dt[j]), dn, gap_ang_acc) ** 2 for j in gaps])
         clip_var, stuck_var = np.zeros(K - 1), np.zeros(K - 1)
-        iv = np.minimum(np.searchsorted(knots, np.arange(knots[0], knots[-1]), side="right") - 1, K - 2)
+        clips = rails is not None and gyro is not None
+        if stuck is not None or clips:  # each sample's knot interval
+            iv = np.minimum(np.searchsorted(knots, np.arange(knots[0], knots[-1]), side="right") - 1, K - 2)
         if stuck is not None:
             for i in range(3):
                 n = np.bincount(iv[stuck[knots[0]:knots[-1], i]], minlength=K - 1)
                 stuck_var += (stuck_rate_std * n * dn) ** 2
-        if rails is not None and gyro is not None:
+        if clips:
             r = np.asarray(rails, dtype=float)
             g = np.asarray(gyro, dtype=float)[knots[0]:knots[-1]]
             rest_level = np.median(g, axis=0)
