@@ -97,14 +97,21 @@ def score(run, log, d0):
     return FilterResult(0, d1, d0 / d1, total, incl, nees, run.seconds)
 
 
-def run_flight(job):
-    """(kind, index, seed, minutes, with_smoother, extra_args, start_std) -> dict with the flight's results."""
-    kind, i, seed, minutes, with_smoother, extra, start_std, acc_bias, acc_scale, motion, gnss, known_dec = job
+def draw_flight(kind, i, seed, minutes, acc_bias, acc_scale, motion, gnss):
+    """(true calibration, simulated log) of flight ``i`` of ``kind``: every draw from
+    ``default_rng([seed, kind's index, i])``, so any script that calls this sees the bench's flights."""
     rng = np.random.default_rng([seed, list(KINDS).index(kind), i])
     truth = offset_calibration(rng)
     fields = {f.name for f in dataclasses.fields(KINDS[kind])}
     config = KINDS[kind](duration=60.0 * minutes, **{k: v for k, v in motion.items() if k in fields})
-    log = simulate_flight(config, truth=truth, rng=rng, acc_bias=acc_bias, acc_scale=acc_scale, gnss_rate=gnss)
+    return truth, simulate_flight(config, truth=truth, rng=rng, acc_bias=acc_bias, acc_scale=acc_scale,
+                                  gnss_rate=gnss)
+
+
+def run_flight(job):
+    """(kind, index, seed, minutes, with_smoother, extra_args, start_std) -> dict with the flight's results."""
+    kind, i, seed, minutes, with_smoother, extra, start_std, acc_bias, acc_scale, motion, gnss, known_dec = job
+    truth, log = draw_flight(kind, i, seed, minutes, acc_bias, acc_scale, motion, gnss)
     d0 = float(np.linalg.norm(np.eye(3) - truth.matrix))
     out = {"kind": kind, "i": i, "d0": d0}
     with tempfile.TemporaryDirectory() as tmp:
