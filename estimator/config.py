@@ -438,11 +438,25 @@ def _rest_quantisation(rest, step):
     return float(np.mean(step / math.sqrt(12.0) * damp))
 
 
+def _without_rest(base: NoiseConfig, step, rate):
+    """``base`` with what the gyro's quantisation ``step`` (per axis, output unit) alone says, for a log without
+    a rest to measure on: white noise never below step/sqrt(12) per sample, and a rest's bias error
+    (``rest_quant_std``) step/sqrt(12) undamped, the bound for a converter whose dither is unknown (a later rest
+    reads one rounded value, off the offset motion shows by up to half a step: held to the bias learnt in
+    motion, that difference is integrated as a rotation for as long as the rest lasts).  For floating-point
+    data the step is negligible and ``base`` comes back unchanged in effect."""
+    q = float(np.mean(step)) / math.sqrt(12.0)
+    return replace(base, gyro_noise=max(base.gyro_noise, q / math.sqrt(rate)),
+                   rest_quant_std=max(base.rest_quant_std, q))
+
+
 def noise_from_rest(log, seconds=20.0, base: NoiseConfig | None = None):
     """Gyro, accelerometer and magnetometer white noise measured on a rest at the start of ``log``.
 
     The rest is the longest prefix (at most ``seconds``) over which the gyro stays within 5 sigma of its mean
-    (sigma from the first 0.5 s, robustly); shorter than 2 s: ``base`` is returned unchanged.  Returns
+    (sigma from the first 0.5 s, robustly); shorter than 2 s: only the step is known, and ``base`` comes back
+    with ``gyro_noise`` raised to the step's own and ``rest_quant_std`` at its undamped bound
+    (:func:`_without_rest`; ``info`` then has ``rest_s`` and ``gyro_resolution``).  Returns
     ``(noise, info)``: ``noise`` is ``base`` with ``gyro_noise`` (output unit/sqrt(Hz)), ``acc_noise`` (m/s^2
     per sample), ``mag_noise`` (magnetometer unit per sample) and ``rest_quant_std`` (gyro output unit)
     replaced by the measured values (never below the quantisation noise of the data, :func:`resolution` /
@@ -470,7 +484,7 @@ def noise_from_rest(log, seconds=20.0, base: NoiseConfig | None = None):
     # step back from the first motion so that the rest does not include its onset
     end = max(0, end - int(0.5 * rate))
     if end < 2 * rate:
-        return base, {"rest_s": float(end / rate)}
+        return _without_rest(base, step, rate), {"rest_s": float(end / rate), "gyro_resolution": step.tolist()}
     sl = slice(0, end)
     changes = {"gyro_noise": _rest_std(g[sl], step) / math.sqrt(rate),
                "rest_quant_std": _rest_quantisation(g[sl], step)}

@@ -74,6 +74,60 @@ def test_a_converter_coarser_than_its_noise_does_not_mislead_the_scale(coarse_lo
     assert np.all(np.abs(err) < 4 * sigma), (err, sigma)
 
 
+@pytest.fixture(scope="module")
+def coarse_log_without_rest(tmp_path_factory):
+    """The coarse converter's slow motion from the first second (no rest to measure the noise or the offset on),
+    then 40 s still: the rest reads one constant value, 0.2-0.4 count off the offset the motion shows."""
+    rng = np.random.default_rng(11)
+    D = np.diag(1 + ERR) * COARSE + rng.normal(0, 0.005 * COARSE, (3, 3)) * (1 - np.eye(3))
+    truth = GyroCalibration(D, np.array([512.37, 497.81, 505.24]), unit="counts")
+    motion = HandheldConfig(duration=150.0, rate_rms=0.3, initial_rest=0.5, rest_gap=(60.0, 60.0),
+                            rest_length=(40.0, 40.0))
+    log = simulate_flight(motion, truth=truth, rng=rng, with_mag=False, gyro_noise=0.003, bias_rw=0.0)
+    log.gyro = np.round(log.gyro)
+    log.units = {**log.units, "gyro": "counts"}
+    path = tmp_path_factory.mktemp("coarse_moving") / "coarse_moving.csv"
+    write_csv(log, path)
+    return path, truth
+
+
+@pytest.mark.parametrize("smoother", [False, True], ids=["EKF", "smoother"])
+def test_a_coarse_converter_without_a_rest_at_the_start(coarse_log_without_rest, tmp_path, smoother):
+    """Without a rest at the start, the step the data shows still sets the gyro's noise floor and the rest's
+    bias error (``noise_from_rest``'s no-rest branch, undamped step/sqrt(12)).  Without the latter the later
+    rest's rounded reading was held to the bias learnt in motion, its 0.3-count difference integrated as a
+    rotation for 40 s, and the EKF took it into D: x 15.5 % and z 22 % off with a 1-sigma of 0.6-1 %."""
+    path, truth = coarse_log_without_rest
+    out = tmp_path / "cal.json"
+    args = ["refine", str(path), "--out", str(out), "--gyro-unit", "counts", "--nominal-scale", str(COARSE), "--quiet"]
+    assert main(args + (["--smoother"] if smoother else [])) == 0
+    gyro = json.loads(out.read_text())["gyro"]
+    err = np.diag(np.array(gyro["matrix"]) - truth.matrix) / COARSE
+    sigma = np.sqrt(np.diag(np.array(gyro["covariance"])))[[0, 4, 8]] / COARSE
+    assert np.all(np.abs(err) < np.abs(ERR)), (err, ERR)
+    assert np.all(np.abs(err) < 4 * sigma), (err, sigma)
+
+
+def test_without_a_rest_only_the_step_is_known():
+    """noise_from_rest on a log that starts moving: the preset's noise, raised to the step's own, and the rest's
+    bias error at its bound step/sqrt(12) (the dither is unknown); for floating-point data nothing that matters."""
+    from estimator import noise_from_rest
+    from initcal import ImuLog
+
+    rng = np.random.default_rng(1)
+    t = np.arange(3000) / 100.0
+    acc = np.tile([0.0, 0.0, -9.81], (3000, 1))
+    rate = 300.0 * np.sin(t)[:, None] * np.sin(0.1 * t)[:, None] + rng.normal(0, 0.02, (3000, 3))
+    base = NoiseConfig()
+    cfg, info = noise_from_rest(ImuLog(t=t, gyro=np.round(512.3 + rate), acc=acc, units={"gyro": "counts"}), base=base)
+    assert info["rest_s"] < 2.0 and info["gyro_resolution"] == [1.0, 1.0, 1.0]
+    assert cfg.rest_quant_std == pytest.approx(1 / np.sqrt(12), rel=1e-12)
+    assert cfg.gyro_noise == pytest.approx(1 / np.sqrt(12) / np.sqrt(100.0), rel=1e-6)
+    cfg, _ = noise_from_rest(ImuLog(t=t, gyro=rate / 30.0, acc=acc), base=base)
+    # floating-point data: the smallest difference of two values is no lattice, and negligible (rad/s)
+    assert cfg.gyro_noise == base.gyro_noise and cfg.rest_quant_std < 1e-6
+
+
 def test_resolution_and_the_rest_quantisation_are_measured():
     """:func:`estimator.config.resolution` finds a converter's step (1 count; 0.061 deg/s of a 16-bit part in
     rad/s, through the floating-point rounding of the scaling) and :func:`noise_from_rest` the rest's rounding
