@@ -438,6 +438,22 @@ def _rest_quantisation(rest, step):
     return float(np.mean(step / math.sqrt(12.0) * damp))
 
 
+def _drifts_like_noise(rest, rate, step, block_s=0.25, max_ratio=2.0):
+    """Whether the gyro samples ``rest`` (n, 3) of a candidate rest are still: on every axis the spread of their
+    ``block_s`` means is within ``max_ratio`` of white noise's (the samples' std / sqrt(block length)) plus one
+    quantisation ``step`` (per axis: a converter quieter than its step reads a constant, and steps by a count
+    where a slow drift crosses a rounding edge).  A rest's ratio is 0.8-1.2 (BROAD's 22 start rests, the VQF,
+    Fusion and Xsens logs); motion that the start-up bound let through (BROAD cut mid-motion) 2-8 on some axis.
+    Unit-free, so a counts, deg/s or rad/s log is judged alike."""
+    nb = max(2, int(round(block_s * rate)))
+    k = len(rest) // nb
+    if k < 4:
+        return True
+    means = rest[:k * nb].reshape(k, nb, -1).mean(axis=1)
+    white = np.std(rest, axis=0) / math.sqrt(nb)
+    return bool(np.all(np.std(means, axis=0) <= max_ratio * white + np.asarray(step, dtype=float)))
+
+
 def _without_rest(base: NoiseConfig, step, rate):
     """``base`` with what the gyro's quantisation ``step`` (per axis, output unit) alone says, for a log without
     a rest to measure on: white noise never below step/sqrt(12) per sample, and a rest's bias error
@@ -456,7 +472,9 @@ def noise_from_rest(log, seconds=20.0, base: NoiseConfig | None = None):
     The rest is the longest prefix (at most ``seconds``) over which the gyro stays within 5 sigma of its mean
     (sigma from the first 0.5 s, robustly); shorter than 2 s: only the step is known, and ``base`` comes back
     with ``gyro_noise`` raised to the step's own and ``rest_quant_std`` at its undamped bound
-    (:func:`_without_rest`; ``info`` then has ``rest_s`` and ``gyro_resolution``).  Returns
+    (:func:`_without_rest`; ``info`` then has ``rest_s`` and ``gyro_resolution``).  A prefix whose slow drift is
+    beyond its noise's (:func:`_drifts_like_noise`: a log that starts in motion) is no rest either (``info``
+    adds ``rest_rejected_s``, its length).  Returns
     ``(noise, info)``: ``noise`` is ``base`` with ``gyro_noise`` (output unit/sqrt(Hz)), ``acc_noise`` (m/s^2
     per sample), ``mag_noise`` (magnetometer unit per sample) and ``rest_quant_std`` (gyro output unit)
     replaced by the measured values (never below the quantisation noise of the data, :func:`resolution` /
@@ -486,6 +504,10 @@ def noise_from_rest(log, seconds=20.0, base: NoiseConfig | None = None):
     if end < 2 * rate:
         return _without_rest(base, step, rate), {"rest_s": float(end / rate), "gyro_resolution": step.tolist()}
     sl = slice(0, end)
+    if not _drifts_like_noise(g[sl], rate, step):
+        # a log that starts moving widens the head's spread, and so the bound, to the motion's own
+        return _without_rest(base, step, rate), {"rest_s": 0.0, "gyro_resolution": step.tolist(),
+                                                 "rest_rejected_s": float(end / rate)}
     changes = {"gyro_noise": _rest_std(g[sl], step) / math.sqrt(rate),
                "rest_quant_std": _rest_quantisation(g[sl], step)}
     acc = np.asarray(log.acc, dtype=float)

@@ -2,6 +2,7 @@
 the scale factors 4-8 % off the datasheet are found from a hand-held log without a magnetometer, and the bias
 (a converter offset) from the rest the log starts with."""
 import json
+import os
 
 import numpy as np
 import pytest
@@ -126,6 +127,44 @@ def test_without_a_rest_only_the_step_is_known():
     cfg, _ = noise_from_rest(ImuLog(t=t, gyro=rate / 30.0, acc=acc), base=base)
     # floating-point data: the smallest difference of two values is no lattice, and negligible (rad/s)
     assert cfg.gyro_noise == base.gyro_noise and cfg.rest_quant_std < 1e-6
+
+
+def test_a_log_that_starts_moving_is_no_rest():
+    """A log that starts in motion widens the start-up window's spread, and so the bound of what counts as still,
+    to the motion's own: BROAD's trials cut in mid-motion were taken for 5-20 s rests with a gyro noise 20-400
+    times the sensor's and the motion's mean for the bias.  The prefix must also drift like its noise
+    (block means within 2x white noise's, plus a step); a real rest (the VQF fixture's) still is one."""
+    from estimator import noise_from_rest
+    from gyrocal.readers import read_log
+    from initcal import ImuLog
+
+    t = np.arange(3000) / 100.0
+    acc = np.tile([0.0, 0.0, -9.81], (3000, 1))
+    moving = 3.0 * np.sin(t)[:, None] + np.random.default_rng(2).normal(0, 0.01, (3000, 3))  # rad/s from t = 0
+    base = NoiseConfig()
+    cfg, info = noise_from_rest(ImuLog(t=t, gyro=moving, acc=acc), base=base)
+    assert info["rest_s"] == 0.0 and info["rest_rejected_s"] > 2.0 and "gyro_mean" not in info
+    assert cfg.gyro_noise == base.gyro_noise
+    log = read_log(os.path.join(os.path.dirname(__file__), "data", "vqf", "imu_data.npz"))
+    cfg, info = noise_from_rest(log, base=base)
+    assert info["rest_s"] > 5.0 and "rest_rejected_s" not in info
+    assert cfg.gyro_noise < 1e-3
+
+
+def test_refine_says_when_the_start_was_no_rest(tmp_path, capsys):
+    t = np.arange(3000) / 100.0
+    rng = np.random.default_rng(0)
+    acc = np.tile([0.0, 0.0, -9.81], (3000, 1)) + rng.normal(0, 0.05, (3000, 3))
+    gyro = 3.0 * np.sin(t)[:, None] * np.array([1.0, 0.5, 0.2]) + rng.normal(0, 0.01, (3000, 3))
+    from initcal import ImuLog
+
+    path = tmp_path / "moving.csv"
+    write_csv(ImuLog(t=t, gyro=gyro, acc=acc), path)
+    assert main(["refine", str(path), "--out", str(tmp_path / "cal.json")]) == 0
+    err = capsys.readouterr().err
+    assert f"gyrocal: note: {path}: its first 19.5 s vary little but drift like motion, not like noise: not taken " \
+           f"for a rest (the noise is the profile's, the offset not measured)" in err
+    assert json.loads((tmp_path / "cal.json").read_text())["gyro"]["diagnostics"]["rest_at_start_s"] == 0.0
 
 
 def test_resolution_and_the_rest_quantisation_are_measured():

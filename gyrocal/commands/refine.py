@@ -176,6 +176,10 @@ def run(args):
     out_scale = (args.nominal_scale if init is None and args.nominal_scale
                  else float(np.mean(np.abs(np.diag(init.matrix)))) if init is not None else 1.0)
     noise, rest = noise_from_rest(log, base=PROFILES[profile]().for_gyro_scale(out_scale))
+    if "rest_rejected_s" in rest and not args.quiet:
+        print(f"gyrocal: note: {args.log}: its first {rest['rest_rejected_s']:.1f} s vary little but drift like "
+              f"motion, not like noise: not taken for a rest (the noise is the profile's, the offset not measured)",
+              file=sys.stderr)
     changes = {k: getattr(args, k) for k in ("gyro_noise", "bias_rw", "matrix_rw", "acc_noise", "mag_noise",
                                              "vel_std", "vel_tau") if getattr(args, k) is not None}
     noise = dataclasses.replace(noise, **changes)
