@@ -466,6 +466,47 @@ def _without_rest(base: NoiseConfig, step, rate):
                    rest_quant_std=max(base.rest_quant_std, q))
 
 
+def still_offset(log, rate_band, min_s=1.0, acc_band=0.1):
+    """The gyro's offset read where ``log`` is stillest, for a log without a rest at its start: the longest run of
+    ``min_s`` windows over which every raw gyro axis spans at most ``2 rate_band`` (output unit) and moves its
+    level by at most ``rate_band`` (first against last quarter), and the accelerometer's level by at most
+    ``acc_band`` m/s^2 on every axis.  ``rate_band`` is the rest detector's threshold in the output unit
+    (``EKFOptions.rest_th_gyr`` times the nominal scale): a window that passes may hide a rotation steady at
+    up to about that much, so that is the offset's 1-sigma (never below the step's step/sqrt(12)).  Returns
+    ``{"offset": (3,), "std": float, "t0": s, "t1": s}`` or None (no such window).  Frames: body (raw)."""
+    from scipy.ndimage import maximum_filter1d, minimum_filter1d, uniform_filter1d
+
+    t = np.asarray(log.t, dtype=float)
+    g = np.asarray(log.gyro, dtype=float)
+    a = np.asarray(log.acc, dtype=float)
+    if len(t) < 20 or not np.all(np.isfinite(g)):
+        return None
+    rate = (len(t) - 1) / (t[-1] - t[0])
+    w = int(round(min_s * rate))
+    q = max(1, w // 4)
+    if len(t) < w + 1 or w < 8:
+        return None
+    span = maximum_filter1d(g, w, axis=0) - minimum_filter1d(g, w, axis=0)
+    lo, hi = w // 2, w - w // 2  # a centred window of w samples covers [i - lo, i + hi)
+    ok = np.zeros(len(t), dtype=bool)
+    centre = np.arange(lo, len(t) - hi + 1)
+    ok[centre] = np.all(span[centre] <= 2.0 * rate_band, axis=1)
+    gm = uniform_filter1d(g, q, axis=0)  # quarter-window means, centred
+    am = uniform_filter1d(np.where(np.isfinite(a), a, np.nanmedian(a, axis=0)), q, axis=0)
+    first, last = centre - lo + q // 2, centre + hi - q + q // 2
+    ok[centre] &= np.all(np.abs(gm[last] - gm[first]) <= rate_band, axis=1)
+    ok[centre] &= np.all(np.abs(am[last] - am[first]) <= acc_band, axis=1)
+    if not ok.any():
+        return None
+    edges = np.flatnonzero(np.diff(np.r_[0, ok.astype(np.int8), 0]))
+    runs = edges.reshape(-1, 2)
+    i0, i1 = runs[np.argmax(runs[:, 1] - runs[:, 0])]
+    k0, k1 = max(0, i0 - lo), min(len(t), i1 - 1 + hi)
+    step = float(np.mean(resolution(g)))
+    return {"offset": g[k0:k1].mean(axis=0), "std": max(float(rate_band), step / math.sqrt(12.0)),
+            "t0": float(t[k0] - t[0]), "t1": float(t[k1 - 1] - t[0])}
+
+
 def noise_from_rest(log, seconds=20.0, base: NoiseConfig | None = None):
     """Gyro, accelerometer and magnetometer white noise measured on a rest at the start of ``log``.
 

@@ -1,6 +1,7 @@
 """A raw-counts gyro started from its datasheet scale (`gyrocal refine --gyro-unit counts --nominal-scale S`):
 the scale factors 4-8 % off the datasheet are found from a hand-held log without a magnetometer, and the bias
 (a converter offset) from the rest the log starts with."""
+import dataclasses
 import json
 import os
 
@@ -107,6 +108,28 @@ def test_a_coarse_converter_without_a_rest_at_the_start(coarse_log_without_rest,
     sigma = np.sqrt(np.diag(np.array(gyro["covariance"])))[[0, 4, 8]] / COARSE
     assert np.all(np.abs(err) < np.abs(ERR)), (err, ERR)
     assert np.all(np.abs(err) < 4 * sigma), (err, sigma)
+
+
+def test_the_offset_is_read_where_the_log_is_stillest(coarse_log_without_rest, capsys, tmp_path):
+    """Without a rest at the start, a counts log's offset starts from its stillest stretch (the 40-s rest
+    here), to the rest detector's threshold (2 deg/s = 1.05 counts at 30 per rad/s), not from the median output
+    with 0.5 rad/s of doubt (which let BROAD's fast translation 18, re-read in counts, take its z offset 5
+    counts off and then see no rest through it: D_yy 26 % off)."""
+    from estimator.config import still_offset
+    from gyrocal.csvlog import read_csv
+
+    path, truth = coarse_log_without_rest
+    log = read_csv(str(path), gyro_unit="counts")
+    still = still_offset(log, np.radians(2.0) * COARSE)
+    assert still["std"] == pytest.approx(np.radians(2.0) * COARSE)
+    assert np.all(np.abs(still["offset"] - truth.bias) <= 0.5)  # the rest's rounded reading
+    assert 55.0 < still["t0"] < still["t1"] < 110.0 and still["t1"] - still["t0"] > 30.0
+    moving = dataclasses.replace(log, gyro=log.gyro + 40.0 * np.sin(3.0 * log.t)[:, None])
+    assert still_offset(moving, np.radians(2.0) * COARSE) is None
+    assert main(["refine", str(path), "--out", str(tmp_path / "cal.json"), "--gyro-unit", "counts",
+                 "--nominal-scale", str(COARSE)]) == 0
+    assert (f"no rest at the start to measure the gyro's offset; the bias starts from its output where it is "
+            f"stillest ({still['t0']:.1f}-{still['t1']:.1f} s)") in capsys.readouterr().err
 
 
 def test_without_a_rest_only_the_step_is_known():

@@ -120,8 +120,9 @@ def run(args):
 
     import numpy as np
 
-    from estimator import PROFILES, GyroCalEKF, noise_from_rest
-    from estimator.config import NOMINAL_CROSS_STD, NOMINAL_SCALE_STD, factory_prior, stuck_time_for
+    from estimator import PROFILES, EKFOptions, GyroCalEKF, noise_from_rest
+    from estimator.config import (NOMINAL_CROSS_STD, NOMINAL_SCALE_STD, factory_prior, still_offset,
+                                  stuck_time_for)
     from initcal.errors import InputError, UnobservableError
     from initcal.model import PARAMETER_NAMES, GyroCalibration
 
@@ -201,17 +202,23 @@ def run(args):
                         max(rest["gyro_resolution"]) / np.sqrt(12.0))
             cov[9:, 9:] = np.diag([sig_b**2] * 3)
         elif unit == "counts":
-            # a raw converter's offset (often half its range) is no factory tolerance: without a rest the start
-            # is the log's median output, with 0.5 rad/s of doubt: rates average out over a recording only
-            # roughly (a hand that turns the sensor one way fast and back slowly: BROAD's 34 re-read in counts
-            # has its median 0.8 rad/s off the offset)
-            b0 = np.median(log.gyro, axis=0)
-            cov[9:, 9:] = np.diag([(NO_REST_BIAS_STD * scale) ** 2] * 3)
+            # a raw converter's offset (often half its range) is no factory tolerance: without a rest at the start
+            # it is read where the log is stillest (a pause, a rest at its end), to the rest detector's threshold;
+            # without one, the log's median output, with 0.5 rad/s of doubt: rates average out over a recording
+            # only roughly (a hand that turns the sensor one way fast and back slowly: BROAD's 34 re-read in
+            # counts has its median 0.8 rad/s off the offset)
+            still = still_offset(log, np.radians(EKFOptions().rest_th_gyr) * scale)
+            if still is not None:
+                b0, sig_b = still["offset"], still["std"]
+                where_b = f"its output where it is stillest ({still['t0']:.1f}-{still['t1']:.1f} s)"
+            else:
+                b0, sig_b = np.median(log.gyro, axis=0), NO_REST_BIAS_STD * scale
+                where_b = "the log's median output"
+            cov[9:, 9:] = np.diag([sig_b**2] * 3)
             if not args.quiet:
                 print(f"gyrocal: warning: {args.log}: no rest at the start to measure the gyro's offset; the bias "
-                      f"starts from the log's median output {np.round(b0, 1).tolist()} counts (1-sigma "
-                      f"{NO_REST_BIAS_STD * scale:.1f}); a log that starts still, or --init CAL.json, does better",
-                      file=sys.stderr)
+                      f"starts from {where_b} {np.round(b0, 1).tolist()} counts (1-sigma {sig_b:.1f}); a log "
+                      f"that starts still, or --init CAL.json, does better", file=sys.stderr)
         init = GyroCalibration(D0, b0, cov, unit=unit, method="nominal")
     start = init
     log, mag_lag = _magnetometer_delay(args, log, start)
