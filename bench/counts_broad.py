@@ -15,7 +15,8 @@ from their physics before the first run of this script).  The command, as a user
 
 References: VQF 6D (``vqf.VQF(Ts).updateBatch(gyr, acc)["quat6D"]``, its defaults) fed with the datasheet scale
 (``(raw - rest mean) / S``, the first 5 s being still; with ``--start-moving``, the log cut to start 0.5 s
-before its motion, the median output) and with the true calibration.  Metric: BROAD's
+before its motion, the median output; refine starts from its stillest stretch, ``estimator.config.still_offset``)
+and with the true calibration.  Metric: BROAD's
 inclination RMSE over the movement samples, degrees (a 6D estimate has no heading to judge).  Per trial and axis
 the learnt scale's error from the true one (%, with the reported 1-sigma) and whether it is closer to the truth
 than the datasheet on every axis.
@@ -141,7 +142,7 @@ def main():
     ap.add_argument("--trials", default="", help="comma-separated trial numbers (default all)")
     ap.add_argument("--start-moving", action="store_true",
                     help="cut each log to start 0.5 s before its motion: no rest to measure the offset on (VQF's "
-                         "zero is then the median output, as refine's start)")
+                         "zero is then the median output; refine's, the log's stillest stretch)")
     add_common_options(ap, os.path.join(RESULTS, "counts_broad.txt"))
     args = ap.parse_args()
     paths = trial_files([DATA, *args.data])

@@ -88,9 +88,11 @@ __all__ = ["smooth", "smooth_after_ekf", "ekf_initial", "SmootherResult", "Smoot
 #: (steps of D, b and attitude) still has to pass before anything is returned.
 _ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small")
 #: solves per window that may stop at IPOPT's iteration limit and be relinearised about their iterate: a start
-#: far off needs one or two (BROAD's 07 and 30 re-read in counts: one); more is a problem that does not settle,
-#: and a failure after minutes beats one after hours
-_MAX_CAPPED = 3
+#: far off needs one or two (BROAD's 07 and 30 re-read in counts: one), an EKF start that was itself lost for a
+#: while up to six (BROAD's 30 re-read in counts and cut to its motion: 6, then it converges in 10
+#: relinearisations); the steps shrink, but not monotonically, so the bound is a count: more is a problem that
+#: does not settle, and a failure after minutes beats one after hours
+_MAX_CAPPED = 8
 #: weight of the heading gauge (first knot's rotation about the vertical) when nothing else fixes the heading
 _GAUGE_WEIGHT = 1e4
 #: Rademacher probes of the trace estimates tr(H^-1 H_g) (their relative error ~ sqrt(2 / (probes p_g)))

@@ -332,18 +332,21 @@ def test_non_converged_solve_raises_with_stats_and_no_answer(flight):
 
 
 def test_a_solve_at_its_iteration_limit_is_relinearised_about_its_iterate(flight):
-    """Up to three times a window, IPOPT's iterate at its limit is the next linearisation point (a start degrees
-    off, an EKF still learning D, takes more than 200 iterations; BROAD's 07 and 30 as 30-count logs): with 3
-    iterations a solve (3 stop at the limit) it reaches the answer of the full solves; with 2 it needs a fourth
-    and fails, rather than relinearising on for as long as a problem that does not settle would take."""
+    """Up to eight times a window, IPOPT's iterate at its limit is the next linearisation point (a start degrees
+    off, an EKF still learning D, takes more than 200 iterations; BROAD's 07 and 30 as 30-count logs, 30 cut to
+    its motion six times): with 3 and 2 iterations a solve (3 and 4 stop at the limit) it reaches the answer of
+    the full solves; with 1 it needs a ninth and fails, rather than relinearising on for as long as a problem
+    that does not settle would take."""
     log = flight[0].slice(0, 1500)
     full = smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, attitude_init="complementary")
-    capped = smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, max_iter=3, attitude_init="complementary")
-    assert capped.stats["capped"] == 3 and full.stats["capped"] == 0
-    assert np.abs(capped.calibration.vector - full.calibration.vector).max() < 0.05 * full.calibration.std.min()
+    assert full.stats["capped"] == 0
+    for it, n_capped in ((3, 3), (2, 4)):
+        capped = smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, max_iter=it, attitude_init="complementary")
+        assert capped.stats["capped"] == n_capped
+        assert np.abs(capped.calibration.vector - full.calibration.vector).max() < 0.05 * full.calibration.std.min()
     with pytest.raises(SmootherNotConverged, match=r"IPOPT stopped with status 'Maximum_Iterations_Exceeded' after "
-                                                   r"2 iterations \(relinearisation 4\)"):
-        smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, max_iter=2, attitude_init="complementary")
+                                                   r"1 iterations \(relinearisation 9\)"):
+        smooth(log, PRIOR, NoiseConfig(), mag_field_ned=FIELD_NED, max_iter=1, attitude_init="complementary")
 
 
 def test_relinearisation_that_does_not_settle_raises(flight):
