@@ -47,16 +47,31 @@ COARSE = 30.0  # counts per rad/s: a 10-bit converter on a +-1000 deg/s gyro, on
 def coarse_log(tmp_path_factory):
     """Slow hand-held motion (0.3 rad/s RMS per axis) read by a converter whose noise (0.03 count) is far below its
     step: every rest reads one constant value, off the true offset by a fraction of a count."""
+    return _coarse_csv(tmp_path_factory.mktemp("coarse") / "coarse.csv",
+                       HandheldConfig(duration=180.0, rate_rms=0.3, initial_rest=20.0))
+
+
+def _coarse_csv(path, motion):
+    """Write ``motion`` read by the coarse converter (seed 11, noise 0.003 count, offsets off the lattice) to
+    ``path``; returns (path, truth)."""
     rng = np.random.default_rng(11)
     D = np.diag(1 + ERR) * COARSE + rng.normal(0, 0.005 * COARSE, (3, 3)) * (1 - np.eye(3))
     truth = GyroCalibration(D, np.array([512.37, 497.81, 505.24]), unit="counts")
-    log = simulate_flight(HandheldConfig(duration=180.0, rate_rms=0.3, initial_rest=20.0), truth=truth, rng=rng,
-                          with_mag=False, gyro_noise=0.003, bias_rw=0.0)
+    log = simulate_flight(motion, truth=truth, rng=rng, with_mag=False, gyro_noise=0.003, bias_rw=0.0)
     log.gyro = np.round(log.gyro)
     log.units = {**log.units, "gyro": "counts"}
-    path = tmp_path_factory.mktemp("coarse") / "coarse.csv"
     write_csv(log, path)
     return path, truth
+
+
+def _refine_scale(path, truth, tmp_path, smoother):
+    """refine's datasheet start on a coarse log: (scale error from the truth per axis, its 1-sigma), unitless."""
+    out = tmp_path / "cal.json"
+    args = ["refine", str(path), "--out", str(out), "--gyro-unit", "counts", "--nominal-scale", str(COARSE), "--quiet"]
+    assert main(args + (["--smoother"] if smoother else [])) == 0
+    gyro = json.loads(out.read_text())["gyro"]
+    err = np.diag(np.array(gyro["matrix"]) - truth.matrix) / COARSE
+    return err, np.sqrt(np.diag(np.array(gyro["covariance"])))[[0, 4, 8]] / COARSE
 
 
 @pytest.mark.parametrize("smoother", [False, True], ids=["EKF", "smoother"])
@@ -65,13 +80,7 @@ def test_a_converter_coarser_than_its_noise_does_not_mislead_the_scale(coarse_lo
     for the offset, the EKF drove D 20-90 % off the truth on such logs (BROAD's slow trials turned into 30-count
     logs) and the smoother did not converge.  Now both run, and the scale ends closer to the truth than the
     datasheet on every axis, within 4 sigma."""
-    path, truth = coarse_log
-    out = tmp_path / "cal.json"
-    args = ["refine", str(path), "--out", str(out), "--gyro-unit", "counts", "--nominal-scale", str(COARSE), "--quiet"]
-    assert main(args + (["--smoother"] if smoother else [])) == 0
-    gyro = json.loads(out.read_text())["gyro"]
-    err = np.diag(np.array(gyro["matrix"]) - truth.matrix) / COARSE
-    sigma = np.sqrt(np.diag(np.array(gyro["covariance"])))[[0, 4, 8]] / COARSE
+    err, sigma = _refine_scale(*coarse_log, tmp_path, smoother)
     assert np.all(np.abs(err) < np.abs(ERR)), (err, ERR)
     assert np.all(np.abs(err) < 4 * sigma), (err, sigma)
 
@@ -80,17 +89,9 @@ def test_a_converter_coarser_than_its_noise_does_not_mislead_the_scale(coarse_lo
 def coarse_log_without_rest(tmp_path_factory):
     """The coarse converter's slow motion from the first second (no rest to measure the noise or the offset on),
     then 40 s still: the rest reads one constant value, 0.2-0.4 count off the offset the motion shows."""
-    rng = np.random.default_rng(11)
-    D = np.diag(1 + ERR) * COARSE + rng.normal(0, 0.005 * COARSE, (3, 3)) * (1 - np.eye(3))
-    truth = GyroCalibration(D, np.array([512.37, 497.81, 505.24]), unit="counts")
     motion = HandheldConfig(duration=150.0, rate_rms=0.3, initial_rest=0.5, rest_gap=(60.0, 60.0),
                             rest_length=(40.0, 40.0))
-    log = simulate_flight(motion, truth=truth, rng=rng, with_mag=False, gyro_noise=0.003, bias_rw=0.0)
-    log.gyro = np.round(log.gyro)
-    log.units = {**log.units, "gyro": "counts"}
-    path = tmp_path_factory.mktemp("coarse_moving") / "coarse_moving.csv"
-    write_csv(log, path)
-    return path, truth
+    return _coarse_csv(tmp_path_factory.mktemp("coarse_moving") / "coarse_moving.csv", motion)
 
 
 @pytest.mark.parametrize("smoother", [False, True], ids=["EKF", "smoother"])
@@ -99,13 +100,7 @@ def test_a_coarse_converter_without_a_rest_at_the_start(coarse_log_without_rest,
     bias error (``noise_from_rest``'s no-rest branch, undamped step/sqrt(12)).  Without the latter the later
     rest's rounded reading was held to the bias learnt in motion, its 0.3-count difference integrated as a
     rotation for 40 s, and the EKF took it into D: x 15.5 % and z 22 % off with a 1-sigma of 0.6-1 %."""
-    path, truth = coarse_log_without_rest
-    out = tmp_path / "cal.json"
-    args = ["refine", str(path), "--out", str(out), "--gyro-unit", "counts", "--nominal-scale", str(COARSE), "--quiet"]
-    assert main(args + (["--smoother"] if smoother else [])) == 0
-    gyro = json.loads(out.read_text())["gyro"]
-    err = np.diag(np.array(gyro["matrix"]) - truth.matrix) / COARSE
-    sigma = np.sqrt(np.diag(np.array(gyro["covariance"])))[[0, 4, 8]] / COARSE
+    err, sigma = _refine_scale(*coarse_log_without_rest, tmp_path, smoother)
     assert np.all(np.abs(err) < np.abs(ERR)), (err, ERR)
     assert np.all(np.abs(err) < 4 * sigma), (err, sigma)
 
