@@ -143,7 +143,7 @@ def check_stuck_axis(log: ImuLog):
 
     gyro = np.ascontiguousarray(log.gyro, dtype=float)
     seconds = stuck_time_for(gyro, noise_from_rest(log)[1])
-    n = stuck_samples(seconds, log.mean_rate if np.isfinite(log.mean_rate) else log.rate)
+    n = stuck_samples(seconds, log.rate)  # the filter's nominal (median-step) rate: refine's rule, exactly
     if n <= 0 or len(gyro) <= n:
         return
     mask = stuck_mask(gyro, n, np.full(3, -np.inf), np.full(3, np.inf))
