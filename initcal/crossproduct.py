@@ -25,7 +25,7 @@ import numpy as np
 
 from . import quaternion as qt
 from .diagnostics import ObservabilityLimits, finish
-from .errors import InputError, UnobservableError
+from .errors import UnobservableError
 from .imulog import ImuLog
 from .model import PARAMETER_NAMES
 from .propagation import RotationChain
@@ -304,7 +304,7 @@ class EndPointProblem:
         ``theta``; the raw (unwhitened) residuals and base variances come along for :meth:`update_tau`."""
         keep = np.ones(self.n, bool) if keep is None else keep
         lin = self.chain.linearize(theta, [self.r1[n] for n in self.names])
-        Js, es, ws, cl, grp, raw, base = [], [], [], [], [], [], []
+        Js, es, cl, grp, raw, base = [], [], [], [], [], []
         idx = np.flatnonzero(keep)
         for name, (pred, J) in zip(self.names, lin):
             u = pred / np.linalg.norm(pred, axis=1, keepdims=True)

@@ -200,7 +200,7 @@ def test_from_imucal_folds_or_drops_g_sensitivity():
 def test_counts_cannot_go_to_rad_s_tools():
     cal = GyroCalibration(np.eye(3) * 4767.0, [32768.0] * 3, unit="counts")
     for tool in ("kalibr", "px4", "ardupilot"):
-        with pytest.raises(ValueError, match=f"reads the gyro in rad/s; this calibration's raw unit is 'counts'"):
+        with pytest.raises(ValueError, match="reads the gyro in rad/s; this calibration's raw unit is 'counts'"):
             cv.CONVERTERS[tool][0](cal)
 
 

@@ -313,7 +313,7 @@ def test_a_loop_that_never_updates_raises(flight):
     last = max(k for k, f in enumerate(flags) if f & core.F_UPDATE)  # the last interval closed (sample 99)
     with pytest.raises(RuntimeError, match=_exact(
             "no measurement update for 10.0 s: close the update interval with update() (or use step(), which "
-            "does it every 1/update_rate s)")) as info:
+            "does it every 1/update_rate s)")):
         for k in range(100, len(flight)):
             ekf.predict(flight.gyro[k])
             ekf.accumulate(flight.acc[k], flight.mag[k])

@@ -186,7 +186,7 @@ def test_write_figures_with_an_ekf_result(tmp_path):
 
 def test_format_option_and_unit_warnings_in_the_summary(capsys, tmp_path):
     fusion = os.path.join(DATA, "fusion/sensor_data_head.csv")
-    cols = ",".join([f"t=Time (s)"] + [f"g{a}=Gyroscope {a.upper()} (deg/s)" for a in "xyz"]
+    cols = ",".join(["t=Time (s)"] + [f"g{a}=Gyroscope {a.upper()} (deg/s)" for a in "xyz"]
                     + [f"a{a}=Accelerometer {a.upper()} (g)" for a in "xyz"])
     code, out, err = report(capsys, fusion, "--format", "csv", "--columns", cols, "--out", tmp_path / "a")
     assert code == 0, err
