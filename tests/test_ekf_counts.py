@@ -125,6 +125,8 @@ def test_the_offset_is_read_where_the_log_is_stillest(coarse_log_without_rest, c
                  "--nominal-scale", str(COARSE)]) == 0
     assert (f"no rest at the start to measure the gyro's offset; the bias starts from its output where it is "
             f"stillest ({still['t0']:.1f}-{still['t1']:.1f} s)") in capsys.readouterr().err
+    diag = json.loads((tmp_path / "cal.json").read_text())["gyro"]["diagnostics"]
+    assert diag["bias_start"] == {"from": "stillest stretch", "t0": still["t0"], "t1": still["t1"]}
 
 
 def test_without_a_rest_only_the_step_is_known():
@@ -182,7 +184,8 @@ def test_refine_says_when_the_start_was_no_rest(tmp_path, capsys):
     err = capsys.readouterr().err
     assert f"gyrocal: note: {path}: its first 19.5 s vary little but drift like motion, not like noise: not taken " \
            f"for a rest (the noise is the profile's, the offset not measured)" in err
-    assert json.loads((tmp_path / "cal.json").read_text())["gyro"]["diagnostics"]["rest_at_start_s"] == 0.0
+    diag = json.loads((tmp_path / "cal.json").read_text())["gyro"]["diagnostics"]
+    assert diag["rest_at_start_s"] == 0.0 and diag["bias_start"] == {"from": "factory prior (zero)"}
 
 
 def test_resolution_and_the_rest_quantisation_are_measured():

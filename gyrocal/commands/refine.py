@@ -185,7 +185,9 @@ def run(args):
                                              "vel_std", "vel_tau") if getattr(args, k) is not None}
     noise = dataclasses.replace(noise, **changes)
     acc_norm = _accelerometer_norm(args, log, acc_cal, rest, noise)
+    bias_start = {"from": "init"}  # CAL2.json: where the starting offset came from (s for a window)
     if init is None:
+        bias_start = {"from": "factory prior (zero)"}
         if unit == "counts" and args.nominal_scale is None:
             raise InputError(f"{args.log}: the gyro is in counts; give its datasheet scale with --nominal-scale "
                              f"COUNTS_PER_RAD_S (or a starting calibration with --init CAL.json)")
@@ -201,6 +203,7 @@ def run(args):
             sig_b = max(noise.gyro_noise * np.sqrt(log.rate / n_rest), noise.rest_rate_std * scale,
                         max(rest["gyro_resolution"]) / np.sqrt(12.0))
             cov[9:, 9:] = np.diag([sig_b**2] * 3)
+            bias_start = {"from": "rest at the start", "t0": 0.0, "t1": float(rest["rest_s"])}
         elif unit == "counts":
             # a raw converter's offset (often half its range) is no factory tolerance: without a rest at the start
             # it is read where the log is stillest (a pause, a rest at its end), to the rest detector's threshold;
@@ -211,9 +214,11 @@ def run(args):
             if still is not None:
                 b0, sig_b = still["offset"], still["std"]
                 where_b = f"its output where it is stillest ({still['t0']:.1f}-{still['t1']:.1f} s)"
+                bias_start = {"from": "stillest stretch", "t0": still["t0"], "t1": still["t1"]}
             else:
                 b0, sig_b = np.median(log.gyro, axis=0), NO_REST_BIAS_STD * scale
                 where_b = "the log's median output"
+                bias_start = {"from": "median output"}
             cov[9:, 9:] = np.diag([sig_b**2] * 3)
             if not args.quiet:
                 print(f"gyrocal: warning: {args.log}: no rest at the start to measure the gyro's offset; the bias "
@@ -253,6 +258,7 @@ def run(args):
         "profile_evidence": evidence,
         "noise": {k: v for k, v in dataclasses.asdict(noise).items() if isinstance(v, (int, float))},
         "rest_at_start_s": rest.get("rest_s", 0.0),
+        "bias_start": bias_start,
         "acc_updates_downweighted": counts["acc_downweighted"],
         "mag_mode": ekf.options.mag_mode,
         # s, the stuck-axis detection's time (None: off, the output repeats too often in ordinary motion)
