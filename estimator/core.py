@@ -157,7 +157,7 @@ _FIELDS = [
     # the disturbance began, and the open interval's) and the raw field's world-frame sum
     ("mag_off", 3), ("mag_off_on", 1), ("mag_fit", 27), ("mag_fit_iv", 27), ("mag_raw_sum", 3),
     # start-up: gyro-propagated provisional frame, its sums
-    ("phase", 1), ("t_last", 1), ("t_last_set", 1), ("init_time", 1), ("init_acc", 3), ("init_acc_n", 1), ("init_accg", 3), ("init_accg_n", 1), ("init_mag", 3), ("init_mag_n", 1), ("init_mag_buf", 3 * 128),
+    ("phase", 1), ("t_last", 1), ("t_last_set", 1), ("init_time", 1), ("init_acc", 3), ("init_acc_n", 1), ("init_acc_sq", 1), ("init_accg", 3), ("init_accg_n", 1), ("init_mag", 3), ("init_mag_n", 1), ("init_mag_buf", 3 * 128),
     # counters
     ("n_samples", 1), ("n_intervals", 1), ("n_acc", 1), ("n_acc_downweighted", 1), ("n_mag", 1),
     ("n_mag_rejected", 1), ("n_mag_forced", 1), ("n_rest", 1), ("n_mag_new_ref", 1), ("n_mag_offsets", 1), ("n_vel", 1),
@@ -716,6 +716,7 @@ def accumulate(s, p, acc, has_acc, mag, has_mag, dt):
             s[O_init_acc + 1] += fw1
             s[O_init_acc + 2] += fw2
             s[O_init_acc_n] += 1.0
+            s[O_init_acc_sq] += fw0 * fw0 + fw1 * fw1 + fw2 * fw2
             an = math.sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2])
             if abs(an - p[P_gravity]) < 0.2 * p[P_gravity]:  # for a start-up mean robust to a shock
                 s[O_init_accg] += fw0

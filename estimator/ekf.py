@@ -36,7 +36,7 @@ from initcal.model import GyroCalibration
 from . import core
 from .config import DECLINATION_GIVEN_STD_DEG, EKFOptions, NoiseConfig, config_from_dict, factory_prior
 
-STATE_VERSION = 12
+STATE_VERSION = 13
 #: the kernel's counters: CAL.json's diagnostics under these names, ``n_updates`` without the ``n_``
 _COUNTERS = ("n_samples", "n_intervals", "n_acc", "n_acc_downweighted", "n_mag", "n_mag_rejected", "n_mag_forced",
              "n_rest", "n_mag_new_ref", "n_mag_offsets", "n_vel", "n_vel_downweighted", "n_vel_unreferenced",
@@ -619,6 +619,12 @@ class GyroCalEKF(ExtendedKalmanFilter):
             m = buf[keep].mean(axis=0) if keep.any() else self._view("init_mag") / nm
             self._view("init_mag")[:] = m * nm  # finish_startup takes the reference from these sums
         turn = qt.level(f, m, None if self.options.mag_ref is None else np.asarray(self.options.mag_ref, dtype=float))
+        # the start-up's tilt is the mean specific force's direction: a sensor moving then (a log that starts in
+        # motion) has it off by its linear acceleration over g, about what the window's |f| - g and spread show
+        mean = self._view("init_acc") / n
+        spread = math.sqrt(max(s[core.O_init_acc_sq] / n - float(mean @ mean), 0.0))
+        lin_acc = abs(float(np.linalg.norm(mean)) - self.noise.gravity) + spread
+        self._p[core.PI["init_tilt_std"]] = max(self.options.init_tilt_std, min(0.5, lin_acc / self.noise.gravity))
         if not has_mag:
             self._p[core.PI["init_heading_std"]] = self.options.init_heading_std_no_mag
         core.finish_startup(s, self._p, np.ascontiguousarray(turn, dtype=float), has_mag)

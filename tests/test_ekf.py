@@ -172,6 +172,32 @@ def test_start_up_levels_and_turns_north():
                                rtol=0.05)
 
 
+def test_a_start_in_motion_opens_the_start_up_tilt():
+    """The start-up's tilt is the mean specific force's direction over its 0.2 s: in motion it is off by the
+    linear acceleration over g, and the tilt's 1-sigma says so, |mean f| - g plus the window's spread over g
+    (at most 0.5 rad); at rest it stays ``init_tilt_std``.  The start's actual tilt error is within 3 sigma."""
+    flight = simulate_flight(HandheldConfig(duration=30.0, initial_rest=0.5, acc_rms=3.0), rng=3)
+    k0 = int(np.argmax(np.linalg.norm(np.diff(flight.truth["velocity"], axis=0), axis=1) * 100.0 > 3.0))  # m/s^2
+    moving = flight.slice(k0, len(flight.t))
+    for log, still in ((flight, True), (moving, False)):
+        ekf = GyroCalEKF(None, rate=100.0, mag_mode="off")
+        res = ekf.run(log)
+        k = int(np.argmax(res["update"]))
+        tilt_std = res["attitude_std"][k, :2]
+        if still:
+            np.testing.assert_allclose(tilt_std, ekf.options.init_tilt_std, rtol=0.05)
+        else:
+            assert np.all(tilt_std > 2 * ekf.options.init_tilt_std), tilt_std
+            err = _tilt_error(res["quat"][k], log.truth["quat"][k])
+            assert err < 3 * tilt_std.max(), (err, tilt_std)
+
+
+def _tilt_error(q, q_true):
+    """rad, the angle between the body's down in the estimate and in the truth (heading ignored)."""
+    a, b = qt.rotate(qt.conjugate(q), [0.0, 0.0, 1.0]), qt.rotate(qt.conjugate(q_true), [0.0, 0.0, 1.0])
+    return float(np.arccos(np.clip(a @ b, -1.0, 1.0)))
+
+
 def test_errors_name_the_problem():
     with pytest.raises(ValueError, match="mag_mode must be 'field', 'heading' or 'off', not 'xyz'"):
         GyroCalEKF(mag_mode="xyz")
