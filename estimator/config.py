@@ -218,9 +218,11 @@ class EKFOptions:
         horizontal part defines magnetic north;
     init_time: s, the start-up window: the gyro carries a provisional frame in which the accelerometer and
         magnetometer are averaged, then the frame is leveled and turned north (:func:`initcal.quaternion.level`);
+        while the window's specific force shows linear acceleration beyond init_tilt_std g (| |mean f| - g |
+        plus its spread: a log that starts moving) it goes on, to at most 10 init_time;
     init_tilt_std, init_heading_std: rad, 1-sigma of the attitude after the start-up (heading without a
         magnetometer: ``init_heading_std_no_mag``); the tilt's is at least the start-up window's linear
-        acceleration over g (| |mean f| - g | plus the spread of f, at most 0.5 rad: a log that starts moving);
+        acceleration over g (at most 0.5 rad: a log that starts moving);
     mag_norm_th (relative) and mag_dip_th (deg): a field whose norm or dip differs more from the reference's
         is disturbed and not used;
     mag_new_time, mag_new_first_time: s of steady field (norm and dip within the thresholds) while turning at

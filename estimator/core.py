@@ -1508,7 +1508,12 @@ def sample(s, p, u, acc, has_acc, mag, has_mag, dt, vel, has_vel):
         aid_velocity(s, p, vel[0], vel[1], vel[2])
     if s[O_phase] < 1.0:
         if s[O_init_time] + 0.5 * dt >= p[P_init_time] and s[O_init_acc_n] > 0:
-            return ST_NEEDS_LEVEL
+            # a sensor moving then levels on a mean specific force off by its linear acceleration: the window
+            # goes on (to 10 times its length) while that shows beyond the start-up's tilt sigma, as the mean of
+            # a bounded velocity's acceleration falls with the time averaged
+            still = startup_linear_acc(s, p) <= p[P_init_tilt_std] * p[P_gravity]
+            if still or s[O_init_time] + 0.5 * dt >= 10.0 * p[P_init_time]:
+                return ST_NEEDS_LEVEL
         return ST_OK
     if s[O_T] + 0.5 * dt >= p[P_update_interval]:
         close_interval(s, p)
@@ -1540,6 +1545,18 @@ def sample_scalars(s, p, g0, g1, g2, a0, a1, a2, m0, m1, m2, has, dt, v0=0.0, v1
     vel[0], vel[1], vel[2] = v0, v1, v2
     has_vel = (has & 4) != 0 and math.isfinite(v0) and math.isfinite(v1) and math.isfinite(v2)
     return sample(s, p, u, acc, has_acc, mag, has_mag, dt, vel, has_vel)
+
+
+@njit(cache=_CACHE)
+def startup_linear_acc(s, p):
+    """m/s^2, the linear acceleration the start-up window's specific force shows: | |mean f| - g | plus the
+    spread of f about its mean (the start-up's tilt is the mean's direction, off by about this over g)."""
+    n = s[O_init_acc_n]
+    if n <= 0:
+        return 0.0
+    m0, m1, m2 = s[O_init_acc] / n, s[O_init_acc + 1] / n, s[O_init_acc + 2] / n
+    mm = m0 * m0 + m1 * m1 + m2 * m2
+    return abs(math.sqrt(mm) - p[P_gravity]) + math.sqrt(max(s[O_init_acc_sq] / n - mm, 0.0))
 
 
 @njit(cache=_CACHE)

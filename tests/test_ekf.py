@@ -173,9 +173,11 @@ def test_start_up_levels_and_turns_north():
 
 
 def test_a_start_in_motion_opens_the_start_up_tilt():
-    """The start-up's tilt is the mean specific force's direction over its 0.2 s: in motion it is off by the
-    linear acceleration over g, and the tilt's 1-sigma says so, |mean f| - g plus the window's spread over g
-    (at most 0.5 rad); at rest it stays ``init_tilt_std``.  The start's actual tilt error is within 3 sigma."""
+    """The start-up's tilt is the mean specific force's direction over its window: in motion it is off by the
+    linear acceleration over g, so the window goes on while that shows (|mean f| - g plus the spread of f,
+    beyond init_tilt_std g) for up to 10 times its 0.2 s, and the tilt's 1-sigma says what is left (at most
+    0.5 rad); at rest the window is 0.2 s and the sigma ``init_tilt_std``.  The start's actual tilt error is
+    within 3 sigma."""
     flight = simulate_flight(HandheldConfig(duration=30.0, initial_rest=0.5, acc_rms=3.0), rng=3)
     k0 = int(np.argmax(np.linalg.norm(np.diff(flight.truth["velocity"], axis=0), axis=1) * 100.0 > 3.0))  # m/s^2
     moving = flight.slice(k0, len(flight.t))
@@ -184,10 +186,13 @@ def test_a_start_in_motion_opens_the_start_up_tilt():
         res = ekf.run(log)
         k = int(np.argmax(res["update"]))
         tilt_std = res["attitude_std"][k, :2]
+        window = res["t"][int(np.argmax(res["flags"] & core.F_LEVEL > 0))] - log.t[0]
         if still:
             np.testing.assert_allclose(tilt_std, ekf.options.init_tilt_std, rtol=0.05)
+            assert window == pytest.approx(0.2, abs=0.011)
         else:
             assert np.all(tilt_std > 2 * ekf.options.init_tilt_std), tilt_std
+            assert window == pytest.approx(2.0, abs=0.011)
             err = _tilt_error(res["quat"][k], log.truth["quat"][k])
             assert err < 3 * tilt_std.max(), (err, tilt_std)
 
