@@ -469,13 +469,14 @@ def _without_rest(base: NoiseConfig, step, rate):
                    rest_quant_std=max(base.rest_quant_std, q))
 
 
-def still_offset(log, rate_band, min_s=1.0, acc_band=0.1):
+def still_offset(log, rate_band, min_s=1.0, acc_band=0.1, step=None):
     """The gyro's offset read where ``log`` is stillest, for a log without a rest at its start: the longest run of
     ``min_s`` windows over which every raw gyro axis spans at most ``2 rate_band`` (output unit) and moves its
     level by at most ``rate_band`` (first against last quarter), and the accelerometer's level by at most
     ``acc_band`` m/s^2 on every axis.  ``rate_band`` is the rest detector's threshold in the output unit
     (``EKFOptions.rest_th_gyr`` times the nominal scale): a window that passes may hide a rotation steady at
-    up to about that much, so that is the offset's 1-sigma (never below the step's step/sqrt(12)).  Returns
+    up to about that much, so that is the offset's 1-sigma (never below the step's step/sqrt(12); ``step``
+    per axis, output unit, as :func:`noise_from_rest`'s info has it; None: found here).  Returns
     ``{"offset": (3,), "std": float, "t0": s, "t1": s}`` or None (no such window).  Frames: body (raw)."""
     from scipy.ndimage import maximum_filter1d, minimum_filter1d, uniform_filter1d
 
@@ -505,7 +506,7 @@ def still_offset(log, rate_band, min_s=1.0, acc_band=0.1):
     runs = edges.reshape(-1, 2)
     i0, i1 = runs[np.argmax(runs[:, 1] - runs[:, 0])]
     k0, k1 = max(0, i0 - lo), min(len(t), i1 - 1 + hi)
-    step = float(np.mean(resolution(g)))
+    step = float(np.mean(resolution(g) if step is None else np.asarray(step, dtype=float)))
     return {"offset": g[k0:k1].mean(axis=0), "std": max(float(rate_band), step / math.sqrt(12.0)),
             "t0": float(t[k0] - t[0]), "t1": float(t[k1 - 1] - t[0])}
 

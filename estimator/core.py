@@ -1563,7 +1563,9 @@ def startup_linear_acc(s, p):
 def finish_startup(s, p, turn, has_mag):
     """End the start-up phase: turn the provisional frame onto NED by the quaternion ``turn`` (4, from the
     leveling of the mean start-up specific force and field), set the reference field and open the first
-    interval with the start-up attitude covariance."""
+    interval with the start-up attitude covariance: the tilt's 1-sigma at least the window's linear
+    acceleration over g (:func:`startup_linear_acc`; its direction is the mean specific force's, off by about
+    that in motion), at most 0.5 rad."""
     q = s[O_q:O_q + 4]
     quat_mul_into(q, turn[0], turn[1], turn[2], turn[3], q[0], q[1], q[2], q[3])
     P = s[O_P:O_P + NX * NX].reshape((NX, NX))
@@ -1571,8 +1573,9 @@ def finish_startup(s, p, turn, has_mag):
         for j in range(NX):
             P[i, j] = 0.0
             P[j, i] = 0.0
-    P[0, 0] = p[P_init_tilt_std] ** 2
-    P[1, 1] = p[P_init_tilt_std] ** 2
+    tilt_std = max(p[P_init_tilt_std], min(0.5, startup_linear_acc(s, p) / p[P_gravity]))
+    P[0, 0] = tilt_std ** 2
+    P[1, 1] = tilt_std ** 2
     P[2, 2] = p[P_init_heading_std] ** 2
     for i in range(3, 9):
         P[i, i] = p[P_vel_std] ** 2

@@ -619,14 +619,9 @@ class GyroCalEKF(ExtendedKalmanFilter):
             m = buf[keep].mean(axis=0) if keep.any() else self._view("init_mag") / nm
             self._view("init_mag")[:] = m * nm  # finish_startup takes the reference from these sums
         turn = qt.level(f, m, None if self.options.mag_ref is None else np.asarray(self.options.mag_ref, dtype=float))
-        # the start-up's tilt is the mean specific force's direction: a sensor moving then (a log that starts in
-        # motion) has it off by its linear acceleration over g, about what the window's |f| - g and spread show
-        lin_acc = core.startup_linear_acc(s, self._p)
-        self._p[core.PI["init_tilt_std"]] = max(self.options.init_tilt_std, min(0.5, lin_acc / self.noise.gravity))
         if not has_mag:
             self._p[core.PI["init_heading_std"]] = self.options.init_heading_std_no_mag
         core.finish_startup(s, self._p, np.ascontiguousarray(turn, dtype=float), has_mag)
-        self._p[core.PI["init_tilt_std"]] = self.options.init_tilt_std  # the kernel's still test's, as given
         if has_mag:
             norm = float(np.linalg.norm(self._view("mag_ref")))
             if self.options.mag_ref is not None:

@@ -210,7 +210,8 @@ def run(args):
             # without one, the log's median output, with 0.5 rad/s of doubt: rates average out over a recording
             # only roughly (a hand that turns the sensor one way fast and back slowly: BROAD's 34 re-read in
             # counts has its median 0.8 rad/s off the offset)
-            still = still_offset(log, np.radians(EKFOptions().rest_th_gyr) * scale)
+            still = still_offset(log, np.radians(EKFOptions().rest_th_gyr) * scale,
+                                 step=rest.get("gyro_resolution"))
             if still is not None:
                 b0, sig_b = still["offset"], still["std"]
                 where_b = f"its output where it is stillest ({still['t0']:.1f}-{still['t1']:.1f} s)"
