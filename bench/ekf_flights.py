@@ -3,8 +3,10 @@
 Each flight (:mod:`sim.motion`) is a hand-held motion (``handheld``: OU-like bounded velocity, |a| - g about
 0.6 m/s^2 RMS with peaks of several m/s^2, rates on all three axes, rests) or a multicopter's manoeuvres
 (``drone``: take-off, dashes, climbs, hovers, yaw turns, tilt from the thrust), ``--minutes`` long at 100 Hz
-with the magnetometer (``sim.sensors.FIELD_NED``, noise 0.5 uT), gyro noise 5e-4 rad/s/sqrt(Hz), bias random
-walk 1e-5 rad/s/sqrt(s), accelerometer noise 0.05 m/s^2 (:func:`sim.flight.simulate_flight`'s defaults) and a
+with the magnetometer (``sim.sensors.FIELD_NED``, noise 0.5 uT), gyro noise 5e-4 rad/s/sqrt(Hz), accelerometer
+noise 0.05 m/s^2 (:func:`sim.flight.simulate_flight`'s defaults), the gyro bias random walk the command's profile
+assumes (``NoiseConfig.bias_rw``: 2e-5 rad/s/sqrt(s) hand-held, 5e-5 vehicle; ``--gyro-bias-rw``: another, e.g.
+1e-5, a gyro more stable than assumed, whose NEES is then below its band: conservative) and a
 constant accelerometer bias drawn N(0, ``--acc-bias``^2) per axis (default 0.05 m/s^2, a factory-trimmed part)
 and scale/misalignment errors N(0, ``--acc-scale``^2) per entry (default 0.005); ``--motion FIELD=VALUE`` changes
 the motion (``--motion acc_rms=1.1 --motion vel_tau=0.35``: the BROAD tuning trials' median hand-held motion).  The
@@ -50,6 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import chi2
 
+from estimator import NoiseConfig
 from initcal import GyroCalibration
 from initcal import quaternion as qt
 from sim.benchmark import (add_common_options, attitude_errors, calibration_nees, code_version, parallel_map,
@@ -97,22 +100,30 @@ def score(run, log, d0):
     return FilterResult(0, d1, d0 / d1, total, incl, nees, run.seconds)
 
 
-def draw_flight(kind, i, seed, minutes, acc_bias, acc_scale, motion, gnss):
+def profile_bias_rw(kind):
+    """rad/s/sqrt(s): the gyro bias random walk the command's profile for ``kind`` assumes
+    (:class:`estimator.NoiseConfig`), which the simulated gyro has unless ``--gyro-bias-rw`` says otherwise."""
+    return getattr(NoiseConfig, PROFILES[kind])().bias_rw
+
+
+def draw_flight(kind, i, seed, minutes, acc_bias, acc_scale, motion, gnss, bias_rw=None):
     """(true calibration, simulated log) of flight ``i`` of ``kind``: every draw from
-    ``default_rng([seed, kind's index, i])``, so any script that calls this sees the bench's flights."""
+    ``default_rng([seed, kind's index, i])``, so any script that calls this sees the bench's flights.
+    ``bias_rw`` (rad/s/sqrt(s)): the simulated gyro's bias random walk (None: :func:`profile_bias_rw`)."""
     rng = np.random.default_rng([seed, list(KINDS).index(kind), i])
     truth = offset_calibration(rng)
     fields = {f.name for f in dataclasses.fields(KINDS[kind])}
     config = KINDS[kind](duration=60.0 * minutes, **{k: v for k, v in motion.items() if k in fields})
     return truth, simulate_flight(config, truth=truth, rng=rng, acc_bias=acc_bias, acc_scale=acc_scale,
-                                  gnss_rate=gnss)
+                                  gnss_rate=gnss, bias_rw=profile_bias_rw(kind) if bias_rw is None else bias_rw)
 
 
 def run_flight(job):
     """(kind, index, seed, minutes, with_smoother, extra_args, start_std) -> dict with the flight's results."""
-    kind, i, seed, minutes, with_smoother, extra, start_std, acc_bias, acc_scale, motion, gnss, known_dec = job
-    truth, log = draw_flight(kind, i, seed, minutes, acc_bias, acc_scale, motion, gnss)
-    d0 = float(np.linalg.norm(np.eye(3) - truth.matrix))
+    kind, i, seed, minutes, with_smoother, extra, start_std, acc_bias, acc_scale, motion, gnss, known_dec, brw = job
+    _, log = draw_flight(kind, i, seed, minutes, acc_bias, acc_scale, motion, gnss, brw)
+    # the truth in gyrocal's body frame, the accelerometer's triad (sim.flight.to_accelerometer_frame)
+    d0 = float(np.linalg.norm(np.eye(3) - log.meta["true_calibration"].matrix))
     out = {"kind": kind, "i": i, "d0": d0}
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "flight.csv")
@@ -183,6 +194,9 @@ def main(argv=None):
     ap.add_argument("--acc-scale", type=float, default=0.005,
                     help="1-sigma of each entry of the simulated accelerometer's scale/misalignment error (default "
                          "0.005)")
+    ap.add_argument("--gyro-bias-rw", type=float, default=None, metavar="RAD_S_SQRT_S",
+                    help="the simulated gyro's bias random walk, rad/s/sqrt(s) (default: the profile's, "
+                         "NoiseConfig.bias_rw: 2e-5 hand-held, 5e-5 vehicle)")
     ap.add_argument("--motion", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a field of the motion's config (HandheldConfig or DroneConfig), e.g. acc_rms=1.1")
     ap.add_argument("--start-std", type=float, default=0.015,
@@ -200,12 +214,14 @@ def main(argv=None):
         key, _, value = item.partition("=")
         motion[key] = float(value)
     jobs = [(k, i, a.seed, a.minutes, i < n_smooth, list(a.extra_args or []), a.start_std, a.acc_bias, a.acc_scale,
-             motion, a.gnss, a.declination == "known")
+             motion, a.gnss, a.declination == "known", a.gyro_bias_rw)
             for k in kinds for i in range(a.flights)]
     extra = " " + " ".join(a.extra_args) if a.extra_args else ""
+    brw_text = "the profile's" if a.gyro_bias_rw is None else f"{a.gyro_bias_rw:g} rad/s/sqrt(s)"
     lines = [f"Simulated flights, {code_version()}: {a.flights} x {a.minutes:g} min of each of {', '.join(kinds)}, "
              f"100 Hz, magnetometer on, true D 1-2 % off I per entry, accelerometer bias N(0, {a.acc_bias:g}^2) "
-             f"m/s^2 per axis and scale/misalignment N(0, {a.acc_scale:g}^2) per entry, motion "
+             f"m/s^2 per axis and scale/misalignment N(0, {a.acc_scale:g}^2) per entry, gyro bias random walk "
+             f"{brw_text}, motion "
              f"{motion or 'default'}, seed {a.seed}"
              + (f", GNSS velocity at {a.gnss:g} Hz (declination {a.declination})" if a.gnss > 0 else "") +
              f"; `gyrocal refine flight.csv "

@@ -19,9 +19,9 @@ Error state (34), the state of ``P``::
                  0 with zero variance (the world frame's north is the field's) until a velocity aid arrives,
                  whose frame is true north; then opened by ``declination_std`` (the magnetic declination)
     e   (25:34)  vec(E_true - E), the accelerometer's scale and misalignment error, row-major (it reads
-                 (I + E) f + ba; prior ``acc_matrix_std``, constant): its symmetric part is learnt as gravity
-                 turns in the body; its antisymmetric part, a rotation between the two triads, is not
-                 observable and keeps its prior, which D's skew part then shares
+                 (I + E) f + ba; prior ``acc_matrix_std``, constant), symmetric: the body frame is the
+                 accelerometer's triad orthogonalised (``initcal.model``), so its prior has no antisymmetric
+                 part and the filter's gain never gives it one; it is learnt as gravity turns in the body
 
 Per sample (raw gyro ``u``, step ``dt``; :func:`predict`)::
 
@@ -54,8 +54,8 @@ Per update interval of length ``T`` (:func:`close_interval`):
   body-frame mean then, one with the bias (and ``E``, held with it).  The accelerometer's scale and misalignment
   error ``E`` is a state too (each sample is read as ``inv(I + E) (acc - ba)``): gravity is the reference D is
   learnt against, so an accelerometer off by more than its prior would otherwise pass its error into D with a
-  covariance that does not know it; its antisymmetric part (a rotation between the two sensors) is not
-  observable at all and stays at its prior, and the covariance of D's skew part says so.
+  covariance that does not know it.  It is symmetric: a rotation between the two triads would not be
+  observable, and by the body frame's definition (the accelerometer's triad) it is part of D.
 
   Linear acceleration is the derivative of a bounded velocity: it is absorbed by ``v`` as far as the OU prior
   allows, and only the part that persists (a tilt error makes ``v`` grow by ``g`` per second per rad) corrects

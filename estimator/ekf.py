@@ -34,7 +34,8 @@ from initcal import quaternion as qt
 from initcal.model import GyroCalibration
 
 from . import core
-from .config import DECLINATION_GIVEN_STD_DEG, EKFOptions, NoiseConfig, config_from_dict, factory_prior
+from .config import (DECLINATION_GIVEN_STD_DEG, EKFOptions, NoiseConfig, acc_matrix_prior, config_from_dict,
+                     factory_prior)
 
 STATE_VERSION = 13
 #: the kernel's counters: CAL.json's diagnostics under these names, ``n_updates`` without the ``n_``
@@ -141,7 +142,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
         self._view("motion_scale")[:] = 1.0
         self._set_calibration(cal)
         self._P_internal()[core.ACB, core.ACB] = np.eye(3) * self.noise.acc_offset_std ** 2
-        self._P_internal()[core.ACM, core.ACM] = np.eye(9) * self.noise.acc_matrix_std ** 2
+        self._P_internal()[core.ACM, core.ACM] = acc_matrix_prior(self.noise.acc_matrix_std)
         core.set_acc_matrix(self._s)
         self._p = np.zeros(len(core.PARAMS))
         self._fill_params(mag_norm=None)
@@ -309,8 +310,8 @@ class GyroCalEKF(ExtendedKalmanFilter):
     @property
     def acc_matrix(self):
         """The accelerometer's scale and misalignment error estimate E (3, 3), unitless, body frame: the
-        accelerometer reads ``(I + E) f + acc_bias``.  Its antisymmetric part is not observable (a rotation
-        between the accelerometer's and the gyro's triads) and stays at the start's 0."""
+        accelerometer reads ``(I + E) f + acc_bias``.  Symmetric: the body frame is the accelerometer's own
+        triad, so a rotation between the accelerometer's and the gyro's triads is in :attr:`D`."""
         return self._view("E").reshape(3, 3).copy()
 
     @property

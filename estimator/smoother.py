@@ -72,7 +72,7 @@ from initcal.errors import GyrocalError, InputError, UnobservableError
 from initcal.imulog import ImuLog
 from initcal.model import GyroCalibration
 
-from .config import EKFOptions, NoiseConfig, factory_prior
+from .config import EKFOptions, NoiseConfig, acc_prior, acc_prior_information, factory_prior
 from .core import gap_rotation_std, stuck_mask, stuck_samples
 from .ekf import GyroCalEKF, rail_params
 from .preintegration import (aid_at_knots, chart, chart_inv, initial_attitude, initial_velocity, knot_indices,
@@ -719,16 +719,18 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
     if rm is not None:
         used = lz.n_mag > 0
         w_m = used * inl_m * (lam * irls_weight(np.sum(rm**2, axis=1), _mag_col(lz, mag, "c"), opts.loss) + 1 - lam)
-    acc_std = np.r_[np.full(3, cfg.acc_offset_std), np.full(9, cfg.acc_matrix_std)]
+    held = ~est_acc
+    acc_cov = acc_prior(cfg)[np.ix_(held, held)]
     cov, info, cstats = _covariance(problem, x, p, lz, W, gauge_w, fixed, (rg, ra, ro, rr, rm), rest, grid, mag,
-                                    acc_std[~est_acc], est_acc, opts.heading_std if mag.mode == "heading" else 0.0)
-    for i in np.flatnonzero(~est_acc):
+                                    acc_cov, est_acc, opts.heading_std if mag.mode == "heading" else 0.0)
+    for i in np.flatnonzero(held):
         # a held entry stays where the prior has it: its information goes on unchanged (row 12 + i of the
         # covariance, 18 + i of the information)
         cov = np.insert(np.insert(cov, 12 + i, 0.0, axis=0), 12 + i, 0.0, axis=1)
-        cov[12 + i, 12 + i] = 1.0 / prior.info[18 + i, 18 + i]
         info = np.insert(np.insert(info, 18 + i, 0.0, axis=0), 18 + i, 0.0, axis=1)
-        info[18 + i, 18 + i] = prior.info[18 + i, 18 + i]
+    cov[np.ix_(12 + np.flatnonzero(held), 12 + np.flatnonzero(held))] = acc_cov
+    hi = 18 + np.flatnonzero(held)
+    info[np.ix_(hi, hi)] = prior.info[np.ix_(hi, hi)]
     stats.update(cstats)
     stats["rest_intervals"] = int(rest.sum())
     stats["outliers"] = {"motion": int(np.sum(inl_o < 1)), "mag": int(np.sum((inl_m == 0) & (lz.n_mag > 0))),
@@ -741,7 +743,7 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
 
 
 def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, residuals, rest, grid: _Grid,
-                mag: _Mag, consider_std, est_acc, heading_std=0.0):
+                mag: _Mag, consider_cov, est_acc, heading_std=0.0):
     """Marginal covariance of (D, b at the end, the accelerometer's estimated bias and matrix entries) and
     information of (last attitude, last velocity, the same) for the next window, from the Gauss-Newton Hessian at the optimum (module docstring).
 
@@ -750,7 +752,7 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
     (estimated with Rademacher probes).  Where ``s_g > 1`` the noise of that group was understated and the
     covariance of the estimate is the sandwich ``H^-1 (sum_g s_g H_g + H_prior) H^-1``.  ``est_acc`` (12,) bool:
     which of the accelerometer's (ba, vec(E)) are estimated (the others are among the ``fixed`` variables);
-    ``consider_std``: the 1-sigma of the others, whose effect on the estimate is added.  ``heading_std`` (rad):
+    ``consider_cov``: the prior covariance of the others, whose effect on the estimate is added.  ``heading_std`` (rad):
     1-sigma of the reference field's heading (the heading residuals move by minus their weight per rad of it),
     considered the same way.  Returns (cov of (D, b, the estimated accelerometer entries), info of (last attitude,
     last velocity, the same), stats)."""
@@ -834,7 +836,7 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
     C = cov_w[np.ix_(sel, sel)]
     C = 0.5 * (C + C.T)
     reported = C[6:, 6:].copy()
-    if len(consider_std) and "acc" in Jg:
+    if len(consider_cov) and "acc" in Jg:
         # the accelerometer's held entries, not estimated but uncertain (Schmidt): the estimate moves by -H^-1 J^T dr/dc
         # per unit of it, and the reported covariance
         # gains that times its variance (not the information handed to the next window, which would count the
@@ -842,7 +844,7 @@ def _covariance(problem: Problem, x, p, lz: _Linearised, W, gauge_w, fixed, resi
         # interval
         nc = lz.acc_err.shape[2]
         Uc = solve(np.asarray(Jg["acc"].T @ lz.acc_err.reshape(-1, nc))[order])[len(nuis):][sel[6:]]
-        reported += (Uc * np.asarray(consider_std, dtype=float) ** 2) @ Uc.T
+        reported += Uc @ np.asarray(consider_cov, dtype=float) @ Uc.T
     if heading_std > 0 and "mag" in Jg:
         # the reference's heading (the EKF's declination, with a velocity aid) is taken as given but uncertain:
         # each heading residual w (y - psi_ref + ...) moves by -w per rad of it
@@ -992,8 +994,7 @@ def smooth(log: ImuLog, init: GyroCalibration | None = None, config: NoiseConfig
     info[3:6, 3:6] = np.eye(3) / cfg.vel_std**2  # the velocity prior's stationary distribution
     info[6:18, 6:18] = np.linalg.inv(cov)
     # the accelerometer's bias and matrix (constant over the log): the EKF's priors; 0 holds them (nearly) fixed
-    info[18:21, 18:21] = np.eye(3) / max(cfg.acc_offset_std, 1e-6) ** 2
-    info[21:, 21:] = np.eye(9) / max(cfg.acc_matrix_std, 1e-6) ** 2
+    info[18:, 18:] = acc_prior_information(cfg)
     prior = WindowPrior(theta, info, None, np.zeros(3), np.zeros(3), np.zeros(9))
     quat = np.empty((n, 4))
     knot_t, knot_q, knot_v, windows, parts, bias_t, bias_b = [], [], [], [], [], [], []

@@ -145,7 +145,9 @@ def flight_trial(seed, duration=180.0, motion="handheld", noise=None, prior=None
     ekf = GyroCalEKF(start, noise, rate=rate, **kw)
     res = ekf.run(log)
     final = ekf.calibration
-    truth_end = GyroCalibration(truth.matrix, log.truth["gyro_bias"][-1], unit=truth.unit, method="truth")
+    # the truth in the body frame, the accelerometer's triad (sim.flight.to_accelerometer_frame)
+    truth_end = GyroCalibration(log.meta["true_calibration"].matrix, log.truth["gyro_bias"][-1], unit=truth.unit,
+                                method="truth")
     e = calibration_error(final.matrix, final.bias, truth_end.matrix, truth_end.bias)
     P = final.covariance
     return Trial(seed, start, truth_end, final, e, P, float(e @ np.linalg.solve(P, e)), res, log, ekf)

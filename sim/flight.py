@@ -163,7 +163,9 @@ def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration |
     also measures that point's centripetal and tangential acceleration (a hand swinging the sensor from the
     wrist or the elbow; None: none).
     Each extra error is drawn only when it is non-zero; ``log.meta["true_acc_bias"]`` (3,) m/s^2 and
-    ``["true_acc_matrix"]`` (3, 3) hold the accelerometer's (it reads ``matrix @ (f + bias + noise)``).  ``truth`` is
+    ``["true_acc_matrix"]`` (3, 3) hold the accelerometer's (it reads ``matrix @ (f + bias + noise)``, ``f`` in the
+    axes the motion was simulated in).  With ``acc_scale`` the truth (attitude, body rate, the gyro's matrix) is
+    given in the accelerometer's own triad, gyrocal's body frame (:func:`to_accelerometer_frame`).  ``truth`` is
     the true gyro calibration (default: :func:`random_calibration` with 1 % matrix errors).  ``config`` is a
     :class:`FlightConfig` or any config with a ``trajectory(rng)`` method: :class:`sim.motion.HandheldConfig`
     (hand-held motion with sustained linear acceleration), :class:`sim.motion.DroneConfig` (a multicopter).
@@ -187,7 +189,8 @@ def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration |
     if acc_scale > 0:
         acc_m = np.eye(3) + acc_scale * rng.standard_normal((3, 3))
         log.acc = log.acc @ acc_m.T
-    # the accelerometer's own errors: it reads true_acc_matrix @ (f + true_acc_bias + noise)
+    # the accelerometer's own errors: it reads true_acc_matrix @ (f + true_acc_bias + noise), f in the package's
+    # axes (the frame the motion was simulated in)
     log.meta["true_acc_bias"], log.meta["true_acc_matrix"] = acc_b, acc_m
     if mag_wander > 0 and log.mag is not None:
         psi = ou_path(log.t, mag_wander, mag_wander_tau, rng, 1)[:, 0]
@@ -200,7 +203,33 @@ def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration |
     if gnss_rate > 0:
         log.vel = gnss_velocity(log, gnss_rate, gnss_noise, gnss_wander, gnss_wander_tau, rng)
     log.meta["flight"] = cfg
+    if acc_scale > 0:
+        to_accelerometer_frame(log, accelerometer_frame(acc_m))
     return log
+
+
+def accelerometer_frame(acc_matrix):
+    """The rotation Q (3, 3) from the package's axes to the accelerometer's own triad orthogonalised, for an
+    accelerometer that reads ``acc_matrix @ f`` (``f`` in the package's axes): the left polar decomposition
+    ``acc_matrix = S Q`` (S symmetric positive definite), so that in its own triad it reads ``S f_a`` with
+    ``f_a = Q f``.  gyrocal's body frame is that triad (:mod:`initcal.model`)."""
+    from scipy.linalg import polar
+
+    Q, _ = polar(np.asarray(acc_matrix, dtype=float), side="left")
+    return Q
+
+
+def to_accelerometer_frame(log, Q):
+    """Re-express a simulated log's truth in the accelerometer's triad (``Q`` from :func:`accelerometer_frame`),
+    gyrocal's body frame: the attitude ``q ⊗ q(Q^T)``, the body rate ``Q omega``, the gyro's matrix ``D Q^T``
+    (it reads ``D omega + b`` with ``omega`` in the package's axes); the bias and world-frame quantities are
+    unchanged.  ``log.meta["acc_frame_rotation"]`` keeps Q."""
+    q_ba = Rotation.from_matrix(Q.T).as_quat()[[3, 0, 1, 2]]
+    log.truth["quat"] = qt.normalize(qt.multiply(log.truth["quat"], q_ba))
+    log.truth["omega"] = log.truth["omega"] @ Q.T
+    cal = log.meta["true_calibration"]
+    log.meta["true_calibration"] = dataclasses.replace(cal, matrix=cal.matrix @ Q.T)
+    log.meta["acc_frame_rotation"] = Q
 
 
 def ou_path(times, std, tau, rng, width):

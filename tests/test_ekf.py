@@ -12,7 +12,7 @@ from estimator import EKFOptions, GyroCalEKF, NoiseConfig, config, core
 from initcal import GyroCalibration
 from initcal import quaternion as qt
 from sim.consistency import MAG_REF, attitude_errors, step_through
-from sim.flight import simulate_flight
+from sim.flight import accelerometer_frame, simulate_flight, to_accelerometer_frame
 from sim.motion import HandheldConfig
 
 
@@ -23,7 +23,20 @@ def flight():
 
 #: the error state without the velocity clone v_c (6:9), which equals v right after each update, and the
 #: reference field's heading error (24), which has no variance without a velocity aid
-NO_CLONE = np.r_[0:6, 9:24, 25:34]
+def _free_directions():
+    """(34, 30) basis of the error state's directions that carry variance: all but the velocity clone (6:9), the
+    heading of the reference (24, zero without a velocity aid) and E's antisymmetric part (zero by the body
+    frame's definition): E spanned by the six symmetric unit matrices."""
+    cols = [np.eye(34)[:, i] for i in np.r_[0:6, 9:24]]
+    for i in range(3):
+        for j in range(i, 3):
+            e = np.zeros(34)
+            e[25 + 3 * i + j] = e[25 + 3 * j + i] = 1.0
+            cols.append(e)
+    return np.column_stack(cols)
+
+
+FREE = _free_directions()
 
 
 def _start(log, rng=3):
@@ -106,8 +119,9 @@ def test_filterpy_vocabulary_and_saver(flight):
         P = ekf.P
         assert np.abs(P - P.T).max() <= 1e-12 * np.abs(P).max()
         if ekf.initialized:
-            # positive definite after every predict and update, but for the clone: v_c = v right after an update
-            np.linalg.cholesky(P[np.ix_(NO_CLONE, NO_CLONE)])
+            # positive definite after every predict and update in the directions that carry variance (not the
+            # clone, v_c = v right after an update, nor E's antisymmetric part)
+            np.linalg.cholesky(FREE.T @ P @ FREE)
             assert np.linalg.eigvalsh(P)[0] > -1e-12 * np.abs(P).max()
         if flags & core.F_ACC:
             checked += 1
@@ -268,3 +282,28 @@ def test_a_gap_in_the_samples_opens_the_attitude():
     np.testing.assert_allclose(prior_att([0.01] * 9 + [0.3]) - base, (0.5 * a * (0.3**2 - 0.01**2)) ** 2, rtol=0.02)
     np.testing.assert_allclose(prior_att([0.01] * 9 + [1.0]) - base, 0.5**2, rtol=0.02)
     np.testing.assert_allclose(prior_att([0.01] * 9 + [0.012]), base, rtol=1e-3)
+
+
+def test_the_gyro_turned_against_the_accelerometer_is_learnt_into_D():
+    """The body frame is the accelerometer's triad: an accelerometer turned 1 deg about each axis against the
+    package the gyro was calibrated in is a rotation of the gyro against the body, D's antisymmetric part, which
+    a hand-held log shows.  From D = I known to 1.5 % per entry, 10 min: D ends within 0.45 % (Frobenius) of the
+    truth in the accelerometer's triad, from a start 4.3 % away (measured 0.36 %; with E's antisymmetric part a
+    state of prior 0.3 % per entry, which shares D's skew part unobservably, 0.51 %); E stays symmetric with no
+    variance in its antisymmetric part."""
+    log = simulate_flight(HandheldConfig(duration=600.0, acc_rms=1.1, vel_tau=0.35), rng=11,
+                          truth=GyroCalibration(np.eye(3), np.zeros(3)))
+    R = qt.to_matrix(qt.from_rotvec(np.radians([1.0, -1.0, 1.0])))
+    log.acc = log.acc @ R.T
+    to_accelerometer_frame(log, accelerometer_frame(R))
+    truth = log.meta["true_calibration"].matrix
+    assert np.linalg.norm(truth - np.eye(3)) > 0.03
+    start = np.diag([0.015**2] * 9 + [0.01**2] * 3)  # a start known to 1.5 % per entry (bench/ekf_flights.py's)
+    ekf = GyroCalEKF(GyroCalibration(np.eye(3), np.zeros(3), start), rate=100.0, mag_ref=MAG_REF)
+    ekf.run(log)
+    assert np.linalg.norm(ekf.D - truth) < 0.0045, np.linalg.norm(ekf.D - truth)
+    E = ekf.acc_matrix
+    np.testing.assert_allclose(E, E.T, atol=1e-12)
+    P_E = ekf.P[25:34, 25:34]
+    antisym = np.eye(9) - config.SYMMETRIC_PROJECTOR
+    assert np.abs(antisym @ P_E @ antisym).max() < 1e-15

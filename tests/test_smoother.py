@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from estimator.config import NoiseConfig
+from estimator.config import NoiseConfig, acc_matrix_prior
 from estimator.preintegration import IntervalGrid, knot_indices, preintegrate, velocity_increments
 from estimator.smoother import SmootherNotConverged, SmootherResult, ekf_initial, smooth, smooth_after_ekf
 from estimator.smoother_problem import Layout, MAG_COLS, build
@@ -468,7 +468,7 @@ def test_broad_cuts_converge_and_beat_the_ekf(name, bound):
 
 def test_accelerometer_matrix_estimated_or_considered(short):
     """The accelerometer's matrix error E is estimated by default (the EKF's state): no entry ends less certain
-    than its prior, and the diagonal entry gravity shows most (50 s of hand-held motion: z, 0.19 % from 0.3 %)
+    than its prior (E symmetric: off the diagonal prior / sqrt(2)), and the diagonal entry gravity shows most (50 s of hand-held motion: z, 0.19 % from 0.3 %)
     clearly more certain; with ``smoother_acc_matrix="consider"`` it is
     held at 0 with its prior sigma, and D's covariance carries its effect (no entry more certain than when E
     is estimated from the same data by more than the consider term allows: here, not less certain)."""
@@ -478,7 +478,9 @@ def test_accelerometer_matrix_estimated_or_considered(short):
     assert np.all(res.acc_matrix_std <= 1.0001 * prior) and np.diag(res.acc_matrix_std).min() < 0.8 * prior
     held = smooth(log, PRIOR, NoiseConfig(smoother_acc_matrix="consider"), mag_field_ned=FIELD_NED)
     np.testing.assert_array_equal(held.acc_matrix, 0.0)
-    np.testing.assert_allclose(held.acc_matrix_std, prior, rtol=1e-9)
+    # the symmetric E's prior: prior on the diagonal, prior / sqrt(2) off it (E_ij = E_ji)
+    np.testing.assert_allclose(held.acc_matrix_std, np.sqrt(np.diag(acc_matrix_prior(prior))).reshape(3, 3),
+                               rtol=1e-9)
     assert np.all(held.calibration.std[:9] >= 0.999 * res.calibration.std[:9])
     with pytest.raises(ValueError, match="unknown smoother_acc_matrix 'fit'; use 'estimate' or 'consider'"):
         smooth(log, PRIOR, NoiseConfig(smoother_acc_matrix="fit"), mag_field_ned=FIELD_NED)
