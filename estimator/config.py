@@ -49,8 +49,8 @@ class NoiseConfig:
     acc_matrix_std: 1-sigma at the start of each entry of the accelerometer's scale and misalignment error E (it
         reads (I + E) f + ba), unitless.  E is a state of the EKF and the smoother (constant; the EKF holds it
         with the bias in motion beyond ``acc_offset_hold``): gravity is D's reference, so an accelerometer error
-        the model does not hold goes into D with a covariance that does not know it.  E is symmetric (the prior
-        :func:`acc_matrix_prior`: the body frame is the accelerometer's triad orthogonalised, so a rotation
+        the model does not hold goes into D with a covariance that does not know it.  E is upper triangular (the
+        prior :func:`acc_matrix_prior`: the body frame is the accelerometer's triad orthogonalised, so a rotation
         between the two triads is D's, as D is found against gravity read through that triad) and is learnt as
         gravity turns in the body.  0.003 (a factory-calibrated part's
         residual) was chosen on BROAD's tuning trials among 0.002, 0.003, 0.005 when E was a consider term;
@@ -386,51 +386,42 @@ def factory_prior(matrix, scale_std=FACTORY_SCALE_STD, cross_std=FACTORY_CROSS_S
     return np.diag(std**2)
 
 
-def _commutation():
-    """K (9, 9) with ``vec(E.T) = K vec(E)`` (row-major vec)."""
-    K = np.zeros((9, 9))
-    for i in range(3):
-        for j in range(3):
-            K[3 * i + j, 3 * j + i] = 1.0
-    return K
-
-
-#: (9, 9) projector of a row-major vec(E) onto the symmetric matrices, ``vec((E + E.T) / 2)``
-SYMMETRIC_PROJECTOR = 0.5 * (np.eye(9) + _commutation())
+#: (9,) which entries of a row-major vec(E) are free: the upper triangle with the diagonal (imu_tk's and
+#: :mod:`initcal.accelcal`'s convention: the body x axis on the accelerometer's x axis, the body y axis in its
+#: x-y plane); the three below the diagonal would be a rotation of the whole triad, which no reference sees
+ACC_MATRIX_FREE = np.array([i <= j for i in range(3) for j in range(3)])
 
 
 def acc_matrix_prior(std):
     """The prior covariance (9, 9) of the accelerometer's scale and misalignment error E (it reads
-    ``(I + E) f + ba``, row-major vec), ``std`` unitless: E symmetric, because the body frame is the
-    accelerometer's own triad orthogonalised (:mod:`initcal.model`), so a rotation between the accelerometer's
-    and the gyro's triads is D's, not E's.  The symmetric part of an E whose entries are each N(0, std^2):
-    variance std^2 on the diagonal, std^2 / 2 off it, with E_ij and E_ji equal."""
-    return float(std) ** 2 * SYMMETRIC_PROJECTOR
+    ``(I + E) f + ba``, row-major vec), ``std`` unitless, the 1-sigma of each entry of a sensor's matrix error in
+    its package's axes: E is upper triangular, because the body frame is the accelerometer's own triad
+    orthogonalised (:mod:`initcal.model`), so a rotation between the accelerometer's and the gyro's triads is
+    D's, not E's.  Taking the triad's rotation out of ``I + E_pkg`` (``= U Q``) leaves ``U ~ I + E_pkg - W``
+    with W antisymmetric: the diagonal keeps ``E_pkg``'s (variance std^2), each entry above it the sum of the
+    two cross-axis terms ``E_ij + E_ji`` (2 std^2), those below it 0 with no variance."""
+    var = np.where(ACC_MATRIX_FREE, 2.0 * float(std) ** 2, 0.0)
+    var[[0, 4, 8]] = float(std) ** 2
+    return np.diag(var)
 
 
 def acc_prior(noise):
     """The prior covariance (12, 12) of the accelerometer's (ba, vec(E)) for the :class:`NoiseConfig` ``noise``:
-    ba N(0, acc_offset_std^2) per axis (m/s^2), E symmetric (:func:`acc_matrix_prior`)."""
+    ba N(0, acc_offset_std^2) per axis (m/s^2), E upper triangular (:func:`acc_matrix_prior`)."""
     C = np.zeros((12, 12))
     C[:3, :3] = np.eye(3) * noise.acc_offset_std**2
     C[3:, 3:] = acc_matrix_prior(noise.acc_matrix_std)
     return C
 
 
-#: 1-sigma the batch smoother holds E's antisymmetric part to (0 by the body frame's definition): 0.01 %, a
-#: tenth of D's best-learnt 1-sigma; a hold at 1e-6 (information 1e12) made its relinearisation stall on a
-#: flight aided by GNSS without a magnetometer (steps of 1e-3 that did not settle)
-ACC_ANTISYMMETRIC_HOLD = 1e-4
-
-
 def acc_prior_information(noise, floor=1e-6):
     """The information (12, 12) of :func:`acc_prior`, for the batch smoother: each 1-sigma no smaller than
-    ``floor`` (0 holds the entry nearly fixed), and E's antisymmetric part held at 0 (it is not E's by the body
-    frame's definition) to :data:`ACC_ANTISYMMETRIC_HOLD`."""
+    ``floor`` (0 holds the entry nearly fixed); E's entries below the diagonal, 0 by the body frame's definition,
+    are held so, at ``floor``."""
     info = np.zeros((12, 12))
     info[:3, :3] = np.eye(3) / max(noise.acc_offset_std, floor) ** 2
-    info[3:, 3:] = (SYMMETRIC_PROJECTOR / max(noise.acc_matrix_std, floor) ** 2
-                    + (np.eye(9) - SYMMETRIC_PROJECTOR) / ACC_ANTISYMMETRIC_HOLD**2)
+    var = np.diag(acc_matrix_prior(max(noise.acc_matrix_std, floor)))
+    info[3:, 3:] = np.diag(np.where(ACC_MATRIX_FREE, 1.0 / np.maximum(var, 1e-300), 1.0 / floor**2))
     return info
 
 

@@ -19,9 +19,9 @@ Error state (34), the state of ``P``::
                  0 with zero variance (the world frame's north is the field's) until a velocity aid arrives,
                  whose frame is true north; then opened by ``declination_std`` (the magnetic declination)
     e   (25:34)  vec(E_true - E), the accelerometer's scale and misalignment error, row-major (it reads
-                 (I + E) f + ba; prior ``acc_matrix_std``, constant), symmetric: the body frame is the
-                 accelerometer's triad orthogonalised (``initcal.model``), so its prior has no antisymmetric
-                 part and the filter's gain never gives it one; it is learnt as gravity turns in the body
+                 (I + E) f + ba; prior ``acc_matrix_std``, constant), upper triangular: the body frame is the
+                 accelerometer's triad orthogonalised (``initcal.model``), so the entries below the diagonal
+                 have no variance and the filter's gain never moves them; it is learnt as gravity turns
 
 Per sample (raw gyro ``u``, step ``dt``; :func:`predict`)::
 
@@ -54,7 +54,7 @@ Per update interval of length ``T`` (:func:`close_interval`):
   body-frame mean then, one with the bias (and ``E``, held with it).  The accelerometer's scale and misalignment
   error ``E`` is a state too (each sample is read as ``inv(I + E) (acc - ba)``): gravity is the reference D is
   learnt against, so an accelerometer off by more than its prior would otherwise pass its error into D with a
-  covariance that does not know it.  It is symmetric: a rotation between the two triads would not be
+  covariance that does not know it.  It is upper triangular: a rotation between the two triads would not be
   observable, and by the body frame's definition (the accelerometer's triad) it is part of D.
 
   Linear acceleration is the derivative of a bounded velocity: it is absorbed by ``v`` as far as the OU prior

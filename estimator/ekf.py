@@ -310,8 +310,8 @@ class GyroCalEKF(ExtendedKalmanFilter):
     @property
     def acc_matrix(self):
         """The accelerometer's scale and misalignment error estimate E (3, 3), unitless, body frame: the
-        accelerometer reads ``(I + E) f + acc_bias``.  Symmetric: the body frame is the accelerometer's own
-        triad, so a rotation between the accelerometer's and the gyro's triads is in :attr:`D`."""
+        accelerometer reads ``(I + E) f + acc_bias``.  Upper triangular: the body frame is the accelerometer's
+        own triad, so a rotation between the accelerometer's and the gyro's triads is in :attr:`D`."""
         return self._view("E").reshape(3, 3).copy()
 
     @property

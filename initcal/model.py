@@ -5,10 +5,11 @@ Convention (forward form)::
     raw = D @ omega + b + noise
 
 * ``omega``: true angular rate of the body (sensor) frame relative to the world, in the body frame, rad/s.
-  The body frame is the accelerometer's own triad, orthogonalised (its scale and misalignment error taken
-  symmetric, as imu_tk does): every reference the gyro is calibrated against (gravity, and the field turned by
-  it) is read through the accelerometer's axes, so a rotation of the gyro's triad against them is part of
-  ``D`` (its antisymmetric part), and the attitude is the accelerometer's.
+  The body frame is the accelerometer's own triad, orthogonalised as imu_tk does (:mod:`initcal.accelcal`):
+  the body x axis on the accelerometer's x axis, the body y axis in its x-y plane, so the accelerometer's scale
+  and misalignment matrix is upper triangular.  Every reference the gyro is calibrated against (gravity, and
+  the field turned by it) is read through the accelerometer's axes, so a rotation of the gyro's triad against
+  them is part of ``D``, and the attitude is the accelerometer's.
 * ``raw``: the gyro output, in the gyro's own output unit (``GyroCalibration.unit``: rad/s after a nominal
   scale, deg/s, or ADC counts).
 * ``D`` (3x3, "distortion matrix"): scale factors on the diagonal, misalignment / cross-coupling off it,

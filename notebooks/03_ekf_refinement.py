@@ -26,8 +26,8 @@
 #   R(q_{true}) = \mathrm{Exp}(\varepsilon)\,R(q),$$
 #
 # with $E$ the accelerometer's scale and misalignment error (it reads $(I + E) f + b_a$), estimated because
-# gravity is the reference $D$ is learnt against. $E$ is symmetric: the body frame is the accelerometer's own
-# triad, so a rotation of the gyro's triad against it is part of $D$ (`initcal.model`).
+# gravity is the reference $D$ is learnt against. $E$ is upper triangular: the body frame is the accelerometer's
+# own triad, so a rotation of the gyro's triad against it is part of $D$ (`initcal.model`).
 #
 # **Prediction** with each raw gyro sample $u_k$: $\omega_k = M(u_k - b)$, $M = D^{-1}$,
 # $q_k = q_{k-1}\otimes\exp(\omega_k\,dt)$. Since $d\omega = -M\,dD\,\omega - M\,db - M\,n$, with

@@ -210,13 +210,15 @@ def simulate_flight(config: FlightConfig | None = None, truth: GyroCalibration |
 
 def accelerometer_frame(acc_matrix):
     """The rotation Q (3, 3) from the package's axes to the accelerometer's own triad orthogonalised, for an
-    accelerometer that reads ``acc_matrix @ f`` (``f`` in the package's axes): the left polar decomposition
-    ``acc_matrix = S Q`` (S symmetric positive definite), so that in its own triad it reads ``S f_a`` with
-    ``f_a = Q f``.  gyrocal's body frame is that triad (:mod:`initcal.model`)."""
-    from scipy.linalg import polar
+    accelerometer that reads ``acc_matrix @ f`` (``f`` in the package's axes): the RQ decomposition
+    ``acc_matrix = U Q`` (U upper triangular with a positive diagonal), so that in its own triad it reads
+    ``U f_a`` with ``f_a = Q f``: body x on its x axis, body y in its x-y plane, gyrocal's body frame
+    (:mod:`initcal.model`, as :mod:`initcal.accelcal` and imu_tk)."""
+    from scipy.linalg import rq
 
-    Q, _ = polar(np.asarray(acc_matrix, dtype=float), side="left")
-    return Q
+    U, Q = rq(np.asarray(acc_matrix, dtype=float))
+    sign = np.sign(np.diag(U))
+    return sign[:, None] * Q
 
 
 def to_accelerometer_frame(log, Q):

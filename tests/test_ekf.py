@@ -24,16 +24,10 @@ def flight():
 #: the error state without the velocity clone v_c (6:9), which equals v right after each update, and the
 #: reference field's heading error (24), which has no variance without a velocity aid
 def _free_directions():
-    """(34, 30) basis of the error state's directions that carry variance: all but the velocity clone (6:9), the
-    heading of the reference (24, zero without a velocity aid) and E's antisymmetric part (zero by the body
-    frame's definition): E spanned by the six symmetric unit matrices."""
-    cols = [np.eye(34)[:, i] for i in np.r_[0:6, 9:24]]
-    for i in range(3):
-        for j in range(i, 3):
-            e = np.zeros(34)
-            e[25 + 3 * i + j] = e[25 + 3 * j + i] = 1.0
-            cols.append(e)
-    return np.column_stack(cols)
+    """(34, 27) basis of the error state's directions that carry variance: all but the velocity clone (6:9), the
+    heading of the reference (24, zero without a velocity aid) and E's entries below the diagonal (zero by the
+    body frame's definition)."""
+    return np.eye(34)[:, np.r_[0:6, 9:24, 25 + np.flatnonzero(config.ACC_MATRIX_FREE)]]
 
 
 FREE = _free_directions()
@@ -120,7 +114,7 @@ def test_filterpy_vocabulary_and_saver(flight):
         assert np.abs(P - P.T).max() <= 1e-12 * np.abs(P).max()
         if ekf.initialized:
             # positive definite after every predict and update in the directions that carry variance (not the
-            # clone, v_c = v right after an update, nor E's antisymmetric part)
+            # clone, v_c = v right after an update, nor E below its diagonal)
             np.linalg.cholesky(FREE.T @ P @ FREE)
             assert np.linalg.eigvalsh(P)[0] > -1e-12 * np.abs(P).max()
         if flags & core.F_ACC:
@@ -288,9 +282,9 @@ def test_the_gyro_turned_against_the_accelerometer_is_learnt_into_D():
     """The body frame is the accelerometer's triad: an accelerometer turned 1 deg about each axis against the
     package the gyro was calibrated in is a rotation of the gyro against the body, D's antisymmetric part, which
     a hand-held log shows.  From D = I known to 1.5 % per entry, 10 min: D ends within 0.45 % (Frobenius) of the
-    truth in the accelerometer's triad, from a start 4.3 % away (measured 0.36 %; with E's antisymmetric part a
-    state of prior 0.3 % per entry, which shares D's skew part unobservably, 0.51 %); E stays symmetric with no
-    variance in its antisymmetric part."""
+    truth in the accelerometer's triad, from a start 4.3 % away (measured 0.375 %; with E's antisymmetric part a
+    state of prior 0.3 % per entry, which shares D's skew part unobservably, 0.51 %); E stays upper triangular,
+    with no variance below its diagonal."""
     log = simulate_flight(HandheldConfig(duration=600.0, acc_rms=1.1, vel_tau=0.35), rng=11,
                           truth=GyroCalibration(np.eye(3), np.zeros(3)))
     R = qt.to_matrix(qt.from_rotvec(np.radians([1.0, -1.0, 1.0])))
@@ -302,8 +296,6 @@ def test_the_gyro_turned_against_the_accelerometer_is_learnt_into_D():
     ekf = GyroCalEKF(GyroCalibration(np.eye(3), np.zeros(3), start), rate=100.0, mag_ref=MAG_REF)
     ekf.run(log)
     assert np.linalg.norm(ekf.D - truth) < 0.0045, np.linalg.norm(ekf.D - truth)
-    E = ekf.acc_matrix
-    np.testing.assert_allclose(E, E.T, atol=1e-12)
-    P_E = ekf.P[25:34, 25:34]
-    antisym = np.eye(9) - config.SYMMETRIC_PROJECTOR
-    assert np.abs(antisym @ P_E @ antisym).max() < 1e-15
+    np.testing.assert_array_equal(np.tril(ekf.acc_matrix, -1), 0.0)
+    lower = 25 + np.flatnonzero(~config.ACC_MATRIX_FREE)
+    np.testing.assert_array_equal(ekf.P[lower], 0.0)

@@ -48,7 +48,7 @@ def _mean_nees(trials):
 def test_hand_held_nees_is_not_overconfident(handheld):
     """The mean NEES of the final (D, b) over the hand-held flights lies below the upper end of the 99 % band
     (the filter does not claim more than it knows) and above DIM / 2 (its covariance is not grossly
-    pessimistic either).  Measured 7.85 over 20 flights with an error-free accelerometer."""
+    pessimistic either).  Measured 7.7 over 20 flights with an error-free accelerometer."""
     lo, hi = nees_band(len(handheld), DIM, 0.99)
     mean = _mean_nees(handheld)
     assert DIM / 2 < mean < hi, (mean, DIM / 2, hi)
@@ -57,7 +57,7 @@ def test_hand_held_nees_is_not_overconfident(handheld):
     assert np.abs(z).max() < 3.5, np.abs(z).max()
 
 
-@pytest.mark.xfail(strict=True, reason="mean NEES 7.85 over 20 hand-held 3-min flights with an error-free "
+@pytest.mark.xfail(strict=True, reason="mean NEES 7.7 over 20 hand-held 3-min flights with an error-free "
                                        "accelerometer: below the 95 % band [9.95, 14.24]: the model carries the "
                                        "accelerometer's errors (bias 0.05 m/s^2, scale 0.3 %), which these flights "
                                        "do not have (pessimistic)")
@@ -74,24 +74,24 @@ def _assumed_sensors(acc_scale=None):
     return dict(acc_bias=n.acc_offset_std, acc_scale=n.acc_matrix_std if acc_scale is None else acc_scale)
 
 
-@pytest.mark.parametrize("acc_rms, lo_factor", [(1.5, 1.0), (1.1, 0.9)])
-def test_hand_held_nees_follows_the_motion_against_the_velocity_prior(acc_rms, lo_factor):
+@pytest.mark.parametrize("acc_rms", [1.1, 1.5])
+def test_hand_held_nees_inside_the_95_band_with_the_sensor_errors_the_model_assumes(acc_rms):
     """With the accelerometer errors the model carries, the mean NEES of (D, b) over 20 hand-held flights (over
-    0.35 s) lies inside its two-sided 95 % band when the motion's velocity spread (0.4 m/s at 1.5 m/s^2 RMS)
-    is within the hand-held profile's prior (``vel_std`` 0.5 m/s), measured 12.0 (band [9.95, 14.24]); gentler
-    motion (BROAD's tuning trials' median, 1.1 m/s^2 RMS, 0.29 m/s) makes it conservative, 9.5 (bound: 0.9 times
-    the band's lower end).  Not asserted: motion beyond the prior (2.2 m/s^2 RMS, 0.55 m/s) is overconfident, 18.1
-    (the velocity prior is what bounds how much of the specific force may be motion)."""
+    0.35 s) lies inside its two-sided 95 % band [9.95, 14.24] while the motion's velocity spread is within the
+    hand-held profile's prior (``vel_std`` 0.5 m/s): BROAD's tuning trials' median motion (1.1 m/s^2 RMS,
+    0.29 m/s) measured 10.35, 1.5 m/s^2 (0.4 m/s) 12.6.  Not asserted: motion beyond the prior (2.2 m/s^2,
+    0.55 m/s) is overconfident, 18.1 (the velocity prior is what bounds how much of the specific force may be
+    motion)."""
     trials = [flight_trial(1000 + s, duration=180.0, motion="handheld", sensors=_assumed_sensors(), acc_rms=acc_rms,
                            vel_tau=0.35) for s in range(N_FLIGHTS)]
     lo, hi = nees_band(len(trials), DIM, 0.95)
-    assert lo_factor * lo < _mean_nees(trials) < hi, (_mean_nees(trials), lo, hi)
+    assert lo < _mean_nees(trials) < hi, (_mean_nees(trials), lo, hi)
 
 
 def test_hand_held_nees_inside_the_band_with_an_accelerometer_worse_than_its_prior():
     """The accelerometer's matrix error E is a state, not a consider term: a simulated accelerometer 0.5 % off in
     every entry (the model's prior is 0.3 %; its rotation against the package is D's, the truth being given in
-    the accelerometer's triad) still gives a mean NEES of (D, b) inside its 95 % band (measured 10.4 over 20
+    the accelerometer's triad) still gives a mean NEES of (D, b) inside its 95 % band (measured 13.2 over 20
     flights)."""
     trials = [flight_trial(1000 + s, duration=180.0, motion="handheld", sensors=_assumed_sensors(0.005), acc_rms=1.1,
                            vel_tau=0.35)
@@ -101,8 +101,8 @@ def test_hand_held_nees_inside_the_band_with_an_accelerometer_worse_than_its_pri
 
 
 def test_no_hand_held_run_ends_with_D_further_from_the_truth(handheld):
-    """On every hand-held flight |D - D_true|_F ends below its start (measured: every ratio start/end >= 1.97,
-    median 2.65 in 3 min), and the attitude error stays small after the first 10 s (in which the rest at the
+    """On every hand-held flight |D - D_true|_F ends below its start (measured: every ratio start/end >= 1.92,
+    median 2.59 in 3 min), and the attitude error stays small after the first 10 s (in which the rest at the
     start fixes a bias of up to 0.1 rad/s): RMS below 1.2 deg (measured at most 0.74), max below 4 (2.65)."""
     ratios = _ratios(handheld)
     assert ratios.min() > 1.0, ratios.round(2)

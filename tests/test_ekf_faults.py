@@ -145,12 +145,10 @@ SCENARIOS = {"clean": lambda f: f, "spikes": _spikes, "gyro_spikes": _gyro_spike
              "heading_jump": _heading_jump, "shaking": _shaking, "taps": _taps}
 
 #: bounds the filter meets (deg; dD: max |D - D_true| at the end); measured before/during/after/incl_after/dD:
-#: clean .40/.38/.56/.54/.0009, spikes .40/1.45/1.44/.84/.0035, gyro_spikes .40/24.9/17.9/5.5/.049,
-#: stuck_axis .40/9.44/.66/.58/.0009 (recognised after 0.25 s: EKFOptions.gyro_stuck_time),
-#: dropped .40/7.36/.55/.55/.0007, the three magnetic .40/.40/.56-.57/.54/.0009,
-#: heading_jump .40/59.8/.77/.61/.0015, shaking .40/1.65/.75/.65/.0084, taps .40/1.25/1.90/.84/.0035
-#: (with the EKF's zero-velocity update at rests, EKFOptions.rest_zero_velocity: taps .42/1.72/1.17/.75/.0036,
-#: shaking .42/1.61/.78/.70/.0075, clean .42/.41/.59/.57/.0009)
+#: clean .40/.42/.60/.56/.0015, spikes .40/1.51/1.66/.87/.0034, gyro_spikes .40/24.9/19.3/5.6/.056,
+#: stuck_axis .40/9.44/.66/.61/.0012 (recognised after 0.25 s: EKFOptions.gyro_stuck_time),
+#: dropped .40/7.39/.57/.57/.0011, the three magnetic .40/.45/.62-.63/.56/.0015,
+#: heading_jump .40/59.8/.80/.65/.0021, shaking .40/1.57/.78/.73/.0105, taps .40/1.45/2.09/.95/.0037
 _MAGNETIC = dict(before=1.0, during=1.0, after=1.0, incl_after=0.8, dD=0.005)
 GUARDS = {
     "clean": dict(before=1.0, during=1.0, after=1.0, incl_after=0.8, dD=0.005),
@@ -164,20 +162,25 @@ GUARDS = {
     "taps": dict(before=1.0, during=3.0, after=2.5, incl_after=2.2, dD=0.01),
 }
 #: the target: 15 s after the fault as good as the clean run (its max error after, + 0.3 deg), and D within
-#: 3 sigma (of its start) of the truth; where the model does not meet it yet, what it gives (clean: 0.60 deg)
+#: 3 sigma (of its start) of the truth; where the model does not meet it yet, what it gives (clean: 0.60 deg,
+#: so the target is 0.90)
 TARGET_MARGIN = 0.3
 TARGET_D_SIGMA = 3.0
 NOT_MET = {
-    "spikes": "15 s after: 1.44 deg against 0.86: the accelerometer's 30 m/s^2 spikes (the field's alone: 0.59, "
+    "spikes": "15 s after: 1.66 deg against 0.90: the accelerometer's 30 m/s^2 spikes (the field's alone: 0.59, "
               "they are rejected); each is a 0.3 m/s velocity step, which the velocity prior takes for motion (the "
               "interval's NIS at most 10 for 3 dof, inside the gate) and which widens it as vigorous motion would",
-    "gyro_spikes": "15 s after: 17.9 deg (inclination 5.5); D ends 4.9 % off (15.5 sigma of its start); not "
+    "gyro_spikes": "15 s after: 19.3 deg (inclination 5.6); D ends 5.6 % off (17.6 sigma of its start); not "
                    "taken for faults because real taps make such one-sample excursions: out and back by 4.7 "
                    "rad/s on BROAD's tapping trial 25, 3.9 on 24 (at most 2.6 on its other trials)",
-    "taps": "15 s after: 1.90 deg against 0.86 (inclination 0.84): the one-signed shocks' mean is taken as the "
+    "taps": "15 s after: 2.09 deg against 0.90 (inclination 0.95): the one-signed shocks' mean is taken as the "
             "accelerometer's bias (0.10 m/s^2 on z; with the zero-velocity update at the rest after, which pins "
             "it, 1.17 deg); these taps have no rebound: each adds 0.8 m/s that the trajectory never makes, a "
             "1.6 m/s^2 mean error of the accelerometer over the 10 s",
+    "shaking": "D ends 1.05 % off in D_xy (3.3 sigma of its start, target 3): 8 m/s^2 of horizontal shaking at "
+               "0.4 Hz, beyond the hand-held velocity prior, turns partly into D; 0.84 % when the accelerometer's "
+               "matrix error E had an antisymmetric part, a rotation between the triads no sensor has, which "
+               "took some of it",
 }
 
 

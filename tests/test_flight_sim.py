@@ -45,14 +45,16 @@ def test_simulated_log_has_truth_and_the_stated_noise():
 def test_a_misaligned_accelerometer_gives_the_truth_in_its_own_triad():
     """gyrocal's body frame is the accelerometer's triad orthogonalised (initcal.model): with ``acc_scale`` the
     simulated accelerometer reads ``A f`` (``A = I + E``, E off in every entry), and the truth comes in its triad:
-    there the accelerometer reads ``S f_a`` with S symmetric, and the gyro ``D_a omega_a + b`` exactly."""
+    there the accelerometer reads ``U f_a`` with U upper triangular (a positive diagonal), and the gyro
+    ``D_a omega_a + b`` exactly."""
     cfg = FlightConfig(duration=20.0)
     log = simulate_flight(cfg, rng=5, gyro_noise=0.0, bias_rw=0.0, acc_noise=0.0, mag_noise=0.0, acc_scale=0.02)
     A, Q = log.meta["true_acc_matrix"], log.meta["acc_frame_rotation"]
     np.testing.assert_allclose(Q @ Q.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(Q) > 0
     S = A @ Q.T
-    np.testing.assert_allclose(S, S.T, atol=1e-12)
-    assert np.all(np.linalg.eigvalsh(S) > 0)
+    np.testing.assert_allclose(np.tril(S, -1), 0.0, atol=1e-12)
+    assert np.all(np.diag(S) > 0)
     assert np.linalg.norm(Q - np.eye(3)) > 0.01  # a real rotation between the triads
     cal = log.meta["true_calibration"]
     np.testing.assert_allclose(log.gyro, log.truth["omega"] @ cal.matrix.T + cal.bias, atol=1e-12)

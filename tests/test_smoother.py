@@ -381,11 +381,13 @@ def test_refine_command_with_smoother(tmp_path, capsys, monkeypatch):
     # EKF's CAL2.json the same way
     assert sm.diagnostics["acc_matrix_mode"] == "estimate"
     E, E_std = np.array(sm.diagnostics["acc_matrix"]), np.array(sm.diagnostics["acc_matrix_std"])
-    assert E.shape == (3, 3) and np.all(np.abs(E) < 3 * E_std)
-    assert E_std.max() <= NoiseConfig().acc_matrix_std * (1 + 1e-9)
+    assert E.shape == (3, 3) and np.all(np.abs(E) <= 3 * E_std)
+    # upper triangular (config.acc_matrix_prior; below the diagonal held at 0 to 1e-6)
+    assert np.all(E_std <= np.sqrt(np.diag(acc_matrix_prior(NoiseConfig().acc_matrix_std))).reshape(3, 3) * (1 + 1e-9)
+                  + 1e-5)
     assert main(args + ["--out", str(tmp_path / "ekf.json")]) == 0
     ekf = GyroCalibration.load(tmp_path / "ekf.json")
-    assert np.all(np.abs(np.array(ekf.diagnostics["acc_matrix"])) < 3 * np.array(ekf.diagnostics["acc_matrix_std"]))
+    assert np.all(np.abs(np.array(ekf.diagnostics["acc_matrix"])) <= 3 * np.array(ekf.diagnostics["acc_matrix_std"]))
     assert _nees(sm, truth) < NEES_999
     att = np.loadtxt(tmp_path / "att.csv", delimiter=",", skiprows=1)
     assert att.shape == (len(log), 5)
@@ -468,19 +470,21 @@ def test_broad_cuts_converge_and_beat_the_ekf(name, bound):
 
 def test_accelerometer_matrix_estimated_or_considered(short):
     """The accelerometer's matrix error E is estimated by default (the EKF's state): no entry ends less certain
-    than its prior (E symmetric: off the diagonal prior / sqrt(2)), and the diagonal entry gravity shows most (50 s of hand-held motion: z, 0.19 % from 0.3 %)
-    clearly more certain; with ``smoother_acc_matrix="consider"`` it is
+    than its prior (E upper triangular: 0 below the diagonal, sqrt(2) x above it), and the diagonal entry
+    gravity shows most (50 s of hand-held motion: z, 0.19 % from 0.3 %) clearly more certain; with
+    ``smoother_acc_matrix="consider"`` it is
     held at 0 with its prior sigma, and D's covariance carries its effect (no entry more certain than when E
     is estimated from the same data by more than the consider term allows: here, not less certain)."""
     log, truth, res = short
     prior = NoiseConfig().acc_matrix_std
+    prior_std = np.sqrt(np.diag(acc_matrix_prior(prior))).reshape(3, 3)
     assert res.acc_matrix.shape == (3, 3) and res.acc_matrix_std.shape == (3, 3)
-    assert np.all(res.acc_matrix_std <= 1.0001 * prior) and np.diag(res.acc_matrix_std).min() < 0.8 * prior
+    # below the diagonal held at 0, to the smoother's floor of 1e-6
+    assert np.all(res.acc_matrix_std <= 1.0001 * prior_std + 1e-5) and np.diag(res.acc_matrix_std).min() < 0.8 * prior
     held = smooth(log, PRIOR, NoiseConfig(smoother_acc_matrix="consider"), mag_field_ned=FIELD_NED)
     np.testing.assert_array_equal(held.acc_matrix, 0.0)
-    # the symmetric E's prior: prior on the diagonal, prior / sqrt(2) off it (E_ij = E_ji)
-    np.testing.assert_allclose(held.acc_matrix_std, np.sqrt(np.diag(acc_matrix_prior(prior))).reshape(3, 3),
-                               rtol=1e-9)
+    # the upper-triangular E's prior (config.acc_matrix_prior)
+    np.testing.assert_allclose(held.acc_matrix_std, prior_std, rtol=1e-9)
     assert np.all(held.calibration.std[:9] >= 0.999 * res.calibration.std[:9])
     with pytest.raises(ValueError, match="unknown smoother_acc_matrix 'fit'; use 'estimate' or 'consider'"):
         smooth(log, PRIOR, NoiseConfig(smoother_acc_matrix="fit"), mag_field_ned=FIELD_NED)
