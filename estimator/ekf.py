@@ -37,7 +37,7 @@ from . import core
 from .config import (DECLINATION_GIVEN_STD_DEG, EKFOptions, NoiseConfig, acc_matrix_prior, config_from_dict,
                      factory_prior)
 
-STATE_VERSION = 13
+STATE_VERSION = 14
 #: the kernel's counters: CAL.json's diagnostics under these names, ``n_updates`` without the ``n_``
 _COUNTERS = ("n_samples", "n_intervals", "n_acc", "n_acc_downweighted", "n_mag", "n_mag_rejected", "n_mag_forced",
              "n_rest", "n_mag_new_ref", "n_mag_offsets", "n_vel", "n_vel_downweighted", "n_vel_unreferenced",
