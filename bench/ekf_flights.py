@@ -52,7 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import chi2
 
-from estimator import NoiseConfig
+from estimator.config import PROFILES as NOISE_PROFILES
 from initcal import GyroCalibration
 from initcal import quaternion as qt
 from sim.benchmark import (add_common_options, attitude_errors, calibration_nees, code_version, parallel_map,
@@ -102,13 +102,15 @@ def score(run, log, d0):
 
 def profile_bias_rw(kind):
     """rad/s/sqrt(s): the gyro bias random walk the command's profile for ``kind`` assumes
-    (:class:`estimator.NoiseConfig`), which the simulated gyro has unless ``--gyro-bias-rw`` says otherwise."""
-    return getattr(NoiseConfig, PROFILES[kind])().bias_rw
+    (``estimator.config.PROFILES``), which the simulated gyro has unless ``--gyro-bias-rw`` says otherwise."""
+    return NOISE_PROFILES[PROFILES[kind]]().bias_rw
 
 
 def draw_flight(kind, i, seed, minutes, acc_bias, acc_scale, motion, gnss, bias_rw=None):
     """(true calibration, simulated log) of flight ``i`` of ``kind``: every draw from
-    ``default_rng([seed, kind's index, i])``, so any script that calls this sees the bench's flights.
+    ``default_rng([seed, kind's index, i])``, so any script that calls this sees the bench's flights.  The
+    calibration returned is the drawn one, in the package's axes; with ``acc_scale`` the log's
+    ``meta["true_calibration"]`` is it in the accelerometer's triad, gyrocal's body frame, what is scored.
     ``bias_rw`` (rad/s/sqrt(s)): the simulated gyro's bias random walk (None: :func:`profile_bias_rw`)."""
     rng = np.random.default_rng([seed, list(KINDS).index(kind), i])
     truth = offset_calibration(rng)

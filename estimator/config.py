@@ -421,7 +421,7 @@ def acc_prior_information(noise, floor=1e-6):
     info = np.zeros((12, 12))
     info[:3, :3] = np.eye(3) / max(noise.acc_offset_std, floor) ** 2
     var = np.diag(acc_matrix_prior(max(noise.acc_matrix_std, floor)))
-    info[3:, 3:] = np.diag(np.where(ACC_MATRIX_FREE, 1.0 / np.maximum(var, 1e-300), 1.0 / floor**2))
+    info[3:, 3:] = np.diag(np.divide(1.0, var, out=np.full(9, 1.0 / floor**2), where=ACC_MATRIX_FREE))
     return info
 
 

@@ -719,18 +719,17 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
     if rm is not None:
         used = lz.n_mag > 0
         w_m = used * inl_m * (lam * irls_weight(np.sum(rm**2, axis=1), _mag_col(lz, mag, "c"), opts.loss) + 1 - lam)
-    held = ~est_acc
+    held = np.flatnonzero(~est_acc)
     acc_cov = acc_prior(cfg)[np.ix_(held, held)]
     cov, info, cstats = _covariance(problem, x, p, lz, W, gauge_w, fixed, (rg, ra, ro, rr, rm), rest, grid, mag,
                                     acc_cov, est_acc, opts.heading_std if mag.mode == "heading" else 0.0)
-    for i in np.flatnonzero(held):
+    for i in held:
         # a held entry stays where the prior has it: its information goes on unchanged (row 12 + i of the
         # covariance, 18 + i of the information)
         cov = np.insert(np.insert(cov, 12 + i, 0.0, axis=0), 12 + i, 0.0, axis=1)
         info = np.insert(np.insert(info, 18 + i, 0.0, axis=0), 18 + i, 0.0, axis=1)
-    cov[np.ix_(12 + np.flatnonzero(held), 12 + np.flatnonzero(held))] = acc_cov
-    hi = 18 + np.flatnonzero(held)
-    info[np.ix_(hi, hi)] = prior.info[np.ix_(hi, hi)]
+    cov[np.ix_(12 + held, 12 + held)] = acc_cov
+    info[np.ix_(18 + held, 18 + held)] = prior.info[np.ix_(18 + held, 18 + held)]
     stats.update(cstats)
     stats["rest_intervals"] = int(rest.sum())
     stats["outliers"] = {"motion": int(np.sum(inl_o < 1)), "mag": int(np.sum((inl_m == 0) & (lz.n_mag > 0))),

@@ -26,6 +26,7 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import rq
 from scipy.spatial.transform import Rotation
 
 from initcal import quaternion as qt
@@ -214,8 +215,6 @@ def accelerometer_frame(acc_matrix):
     ``acc_matrix = U Q`` (U upper triangular with a positive diagonal), so that in its own triad it reads
     ``U f_a`` with ``f_a = Q f``: body x on its x axis, body y in its x-y plane, gyrocal's body frame
     (:mod:`initcal.model`, as :mod:`initcal.accelcal` and imu_tk)."""
-    from scipy.linalg import rq
-
     U, Q = rq(np.asarray(acc_matrix, dtype=float))
     sign = np.sign(np.diag(U))
     return sign[:, None] * Q
