@@ -74,7 +74,8 @@ Q_MAG_NED = qt.from_rotvec(np.array([0.0, 0.0, -np.arctan2(FIELD_NED[1], FIELD_N
 @dataclass
 class FilterResult:
     """One filter on one flight: exit status, |D - D_true|_F at the end, start/end ratio, attitude RMSE (total,
-    inclination) deg, NEES of (D, b); NaN when the run failed; the message of a failure."""
+    inclination) deg, NEES of (D, b); NaN when the run failed; the message of a failure; ``z`` (12,) the
+    per-entry errors over their reported 1-sigma, ``[vec(D - D_true) row-major, b - b_true] / sqrt(diag P)``."""
 
     exit: int
     d_error: float
@@ -84,6 +85,7 @@ class FilterResult:
     nees: float
     seconds: float
     message: str = ""
+    z: np.ndarray | None = None
 
 
 def score(run, log, d0):
@@ -97,7 +99,8 @@ def score(run, log, d0):
     world = log.truth["quat"] if log.has_vel else qt.multiply(Q_MAG_NED, log.truth["quat"])
     total, _, incl = attitude_errors(run.quat, world)
     nees = calibration_nees(run.matrix, run.bias, run.covariance, truth.matrix, b_end)
-    return FilterResult(0, d1, d0 / d1, total, incl, nees, run.seconds)
+    err = np.concatenate([(run.matrix - truth.matrix).ravel(), run.bias - b_end])
+    return FilterResult(0, d1, d0 / d1, total, incl, nees, run.seconds, z=err / np.sqrt(np.diag(run.covariance)))
 
 
 def profile_bias_rw(kind):
@@ -179,7 +182,9 @@ def summary(results, kind, name):
             f"truth than the start: {int((ratio < 1).sum())} (target 0); mean NEES {nees.mean():.1f} (95 % band "
             f"[{lo:.1f}, {hi:.1f}] for 12 dof x {len(ok)}: {'inside' if lo <= nees.mean() <= hi else 'OUTSIDE'}); "
             f"attitude RMSE mean {np.mean([f.att_total for f in ok]):.2f} deg (inclination "
-            f"{np.mean([f.att_incl for f in ok]):.2f}); failed runs {len(fs) - len(ok)}"]
+            f"{np.mean([f.att_incl for f in ok]):.2f}); failed runs {len(fs) - len(ok)}",
+            f"{'':8s} {name:8s} per-entry mean z^2 (1 when consistent), D xx xy xz yx yy yz zx zy zz, b x y z: "
+            + " ".join(f"{v:.2f}" for v in np.mean([f.z ** 2 for f in ok], axis=0))]
 
 
 def main(argv=None):
@@ -200,7 +205,8 @@ def main(argv=None):
                     help="the simulated gyro's bias random walk, rad/s/sqrt(s) (default: the profile's, "
                          "NoiseConfig.bias_rw: 2e-5 hand-held, 5e-5 vehicle)")
     ap.add_argument("--motion", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override a field of the motion's config (HandheldConfig or DroneConfig), e.g. acc_rms=1.1")
+                    help="override a field of the motion's config (HandheldConfig or DroneConfig), e.g. acc_rms=1.1; "
+                         "a pair as MIN,MAX, e.g. excitation_gap=20,40")
     ap.add_argument("--start-std", type=float, default=0.015,
                     help="1-sigma of the start's D entries given with --init (default 0.015; 0: no --init)")
     ap.add_argument("--gnss", type=float, default=0.0, metavar="HZ",
@@ -214,7 +220,7 @@ def main(argv=None):
     motion = {}
     for item in a.motion:
         key, _, value = item.partition("=")
-        motion[key] = float(value)
+        motion[key] = tuple(float(v) for v in value.split(",")) if "," in value else float(value)
     jobs = [(k, i, a.seed, a.minutes, i < n_smooth, list(a.extra_args or []), a.start_std, a.acc_bias, a.acc_scale,
              motion, a.gnss, a.declination == "known", a.gyro_bias_rw)
             for k in kinds for i in range(a.flights)]

@@ -214,7 +214,13 @@ class DroneConfig:
     hold: (min, max) s at a set point; hover_prob: chance a set point is a hover;
     yaw_gap: (min, max) s between yaw turns; yaw_turn_deg: (min, max) size of a turn, degrees, either sign;
     max_yaw_rate: peak yaw rate of a turn, rad/s;
-    vibration: RMS airframe vibration per axis, m/s^2 (three tones per axis between vibration_band Hz; 0: none).
+    vibration: RMS airframe vibration per axis, m/s^2 (three tones per axis between vibration_band Hz; 0: none);
+    excitation_gap: (min, max) s between roll/pitch excitation bursts, the kind a flight controller's autotune
+    or system identification flies (None: none, the default): each burst is ``excitation_cycles`` periods of a
+    horizontal velocity oscillation at a frequency drawn from ``excitation_freq`` Hz, along the heading (pitch)
+    or across it (roll), alternately, under a smooth window, whose peak tilt is about ``excitation_tilt_deg``
+    degrees (thrust the only specific force, so the tilt is what the acceleration needs).  A level-flying
+    multicopter turns little about x and y; these bursts are what excite D's roll and pitch columns.
     """
 
     duration: float = 600.0
@@ -232,6 +238,10 @@ class DroneConfig:
     max_yaw_rate: float = 1.5
     vibration: float = 0.0
     vibration_band: tuple = (15.0, 45.0)
+    excitation_gap: tuple | None = None
+    excitation_freq: tuple = (0.3, 1.0)
+    excitation_cycles: int = 4
+    excitation_tilt_deg: float = 15.0
 
     def trajectory(self, rng=None) -> Trajectory:
         return drone_trajectory(self, rng)
@@ -269,6 +279,36 @@ def _yaw_turns(cfg: DroneConfig, t_end, rng):
         return max(2.0, _PEAK * abs(ang) / cfg.max_yaw_rate), ang
 
     return _schedule(cfg.initial_rest + 3.0, t_end, rng, _uniform(*cfg.yaw_gap), draw)
+
+
+def _excitation(t, cfg: DroneConfig, yaw, rng):
+    """Roll/pitch excitation bursts (:class:`DroneConfig` ``excitation_*``): the NED velocity (N, 3) m/s and
+    its exact derivative, the acceleration (N, 3) m/s^2.  A burst at ``t0`` of length ``L`` is
+    ``v = V w(tau) sin(2 pi f tau) u`` with ``tau = t - t0``, the window ``w = sin^4(pi tau / L)`` (the
+    acceleration and its derivative, so the tilt and the body rate, are continuous), ``u`` the heading's
+    horizontal unit vector or the one across it (alternately) at ``t0``, and ``V = g tan(tilt) / (2 pi f)``."""
+    vel, acc = np.zeros((len(t), 3)), np.zeros((len(t), 3))
+    if cfg.excitation_gap is None:
+        return vel, acc
+
+    def draw(r):
+        f = r.uniform(*cfg.excitation_freq)
+        return cfg.excitation_cycles / f, f
+
+    bursts = _schedule(cfg.initial_rest + 3.0, t[-1], rng, _uniform(*cfg.excitation_gap), draw)
+    g = float(np.linalg.norm(GRAVITY_NED))
+    for j, (t0, dur, f) in enumerate(bursts):
+        sel = (t >= t0) & (t <= t0 + dur)
+        tau = t[sel] - t0
+        k0 = int(np.flatnonzero(sel)[0])
+        psi = yaw[k0] + (0.0 if j % 2 == 0 else 0.5 * np.pi)
+        u = np.array([np.cos(psi), np.sin(psi), 0.0])
+        om, a = 2.0 * np.pi * f, np.pi / dur
+        amp = g * np.tan(np.deg2rad(cfg.excitation_tilt_deg)) / om
+        w, wd = np.sin(a * tau) ** 4, 4.0 * a * np.sin(a * tau) ** 3 * np.cos(a * tau)
+        vel[sel] += np.outer(amp * w * np.sin(om * tau), u)
+        acc[sel] += np.outer(amp * (wd * np.sin(om * tau) + w * om * np.cos(om * tau)), u)
+    return vel, acc
 
 
 def thrust_attitude(acc_ned, yaw):
@@ -323,9 +363,12 @@ def drone_trajectory(config: DroneConfig | None = None, rng=None) -> Trajectory:
     yaw, _ = smooth_steps(t, [c[0] for c in turns], [c[1] for c in turns], [c[2] for c in turns])
     yaw = yaw + rng.uniform(-np.pi, np.pi)
 
+    vib_acc, vib_vel = _vibration(t, cfg.vibration, cfg.vibration_band, rng)
+    # drawn after everything else, so a flight without excitation is the one it was before the option existed
+    exc_vel, exc_acc = _excitation(t, cfg, yaw, rng)
+    vel, acc = vel + exc_vel, acc + exc_acc
     quat = thrust_attitude(acc, yaw)
     omega = zoh_rates(t, quat)
     quat = qt.integrate(quat[0], omega[1:], np.diff(t))  # the exact ZOH integral (equal to rounding)
-    vib_acc, vib_vel = _vibration(t, cfg.vibration, cfg.vibration_band, rng)
     segments = _rest_segments(t, cfg.initial_rest, [])
     return Trajectory(t, quat, omega, acc + vib_acc, segments, velocity=vel + vib_vel)

@@ -1,4 +1,6 @@
 """sim.motion: hand-held and multicopter motions with linear acceleration, checked against their own truth."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -105,6 +107,28 @@ def test_drone_manoeuvres(drone):
     yaw_rate = np.abs(drone.omega[:, 2])
     assert yaw_rate.max() > 0.8 and yaw_rate.max() < cfg.max_yaw_rate * 1.2
     assert np.all(np.sqrt(np.mean(drone.omega[:, :2] ** 2, axis=0)) > 0.05)  # tilting excites x and y
+
+
+def test_drone_excitation_bursts_tilt_about_x_and_y_and_leave_the_rest_alone():
+    """Roll/pitch excitation (DroneConfig.excitation_*): the flight without it is unchanged (its draws come after
+    every other), the kinematics stay exact, thrust stays the only specific force, the tilt reaches about the
+    burst's, and the x/y rates grow where the yaw's do not."""
+    cfg = DroneConfig(duration=120.0, excitation_gap=(10.0, 20.0), excitation_tilt_deg=20.0)
+    plain = drone_trajectory(DroneConfig(duration=120.0), rng=4)
+    plain_again = drone_trajectory(dataclasses.replace(cfg, excitation_gap=None), rng=4)
+    np.testing.assert_array_equal(plain.quat, plain_again.quat)
+    burst = drone_trajectory(cfg, rng=4)
+    _check_kinematics(burst, tol_acc=0.01)
+    acc, _ = _specific_force(burst)
+    np.testing.assert_allclose(acc[:, :2], 0.0, atol=1e-8)
+    extra = burst.velocity - plain.velocity
+    on = np.linalg.norm(extra, axis=1) > 1e-9
+    assert 0.1 < on.mean() < 0.9 and np.abs(extra[:, 2]).max() == 0.0  # bursts, horizontal
+    tilt = lambda tr: np.degrees(np.arccos(np.clip(qt.rotate(tr.quat, np.array([0.0, 0.0, 1.0]))[:, 2], -1, 1)))
+    assert tilt(burst)[on].max() > 15.0
+    rms = lambda tr: np.sqrt(np.mean(tr.omega[on] ** 2, axis=0))
+    assert np.all(rms(burst)[:2] > 2.0 * rms(plain)[:2])
+    np.testing.assert_allclose(burst.omega[~on], plain.omega[~on], atol=1e-4)  # a burst's edges start as tau^3
 
 
 def test_drone_vibration_is_in_the_accelerometer_only():
