@@ -220,7 +220,15 @@ class DroneConfig:
     horizontal velocity oscillation at a frequency drawn from ``excitation_freq`` Hz, along the heading (pitch)
     or across it (roll), alternately, under a smooth window, whose peak tilt is about ``excitation_tilt_deg``
     degrees (thrust the only specific force, so the tilt is what the acceleration needs).  A level-flying
-    multicopter turns little about x and y; these bursts are what excite D's roll and pitch columns.
+    multicopter turns little about x and y; these bursts are what excite D's roll and pitch columns;
+    rotor_drag: the rotors' drag in their plane per unit of body-frame velocity, 1/s (0: none, the default:
+    thrust is then the only specific force, and the accelerometer's x and y axes never read one): a real
+    multicopter's accelerometer reads about ``-rotor_drag (v_bx, v_by)`` (0.2-0.6 1/s on small quadrotors),
+    the effect drag-based velocity estimators use;
+    flip_gap: (min, max) s between flips (None: none, the default): a full turn about body x or y (alternately,
+    either sign) in ``flip_time`` s (a quintic profile; peak rate 15/8 * 2 pi / flip_time) on a thrust of
+    ``flip_thrust`` g (reached and left in the first and last fifth of it), as a freestyle pilot flies it; the
+    height lost is climbed back after it (a velocity step of at most ``max_acc``).
     """
 
     duration: float = 600.0
@@ -242,6 +250,10 @@ class DroneConfig:
     excitation_freq: tuple = (0.3, 1.0)
     excitation_cycles: int = 4
     excitation_tilt_deg: float = 15.0
+    rotor_drag: float = 0.0
+    flip_gap: tuple | None = None
+    flip_time: float = 0.6
+    flip_thrust: float = 0.25
 
     def trajectory(self, rng=None) -> Trajectory:
         return drone_trajectory(self, rng)
@@ -311,16 +323,83 @@ def _excitation(t, cfg: DroneConfig, yaw, rng):
     return vel, acc
 
 
-def thrust_attitude(acc_ned, yaw):
+def _flips(t, cfg: DroneConfig, rng):
+    """Flips [(start s, body axis index 0 or 1, sign)] (:class:`DroneConfig` ``flip_*``), each followed by its
+    climb back; [] without ``flip_gap``."""
+    if cfg.flip_gap is None:
+        return []
+    recover = 4.0  # s kept free after a flip for the climb back (at most ~2 s at max_acc)
+    flips = _schedule(cfg.initial_rest + 3.0, t[-1] - recover, rng, _uniform(*cfg.flip_gap),
+                      lambda r: (cfg.flip_time + recover, r.choice([-1.0, 1.0])))
+    return [(t0, j % 2, sign) for j, (t0, _, sign) in enumerate(flips)]
+
+
+def _apply_flips(t, cfg: DroneConfig, flips, quat, vel, acc):
+    """Put ``flips`` (:func:`_flips`) into a thrust-borne flight (attitude ``quat``, NED ``vel``, ``acc``
+    from :func:`thrust_attitude`): during a flip the attitude is the flight's turned about the body axis by
+    ``phi(t)`` (0 to 2 pi, quintic) and the specific force is ``-flip_thrust g`` along body z (ramped from and
+    back to the flight's), so the velocity
+    gains ``int (g_ned - T R e_z - acc) dt`` (integrated on a 20x finer grid), which a velocity step after the
+    flip takes back.  Returns (the flips' attitudes or None per sample, vel, acc) with the climb back added."""
+    if not flips:
+        return None, vel, acc
+    g = float(np.linalg.norm(GRAVITY_NED))
+    thrust = cfg.flip_thrust * g
+    flip_q = np.full(quat.shape, np.nan)
+    extra_v, extra_a = np.zeros_like(vel), np.zeros_like(acc)
+    for t0, axis, sign in flips:
+        t1 = t0 + cfg.flip_time
+        fine = np.linspace(t0, t1, 20 * int(np.ceil(cfg.flip_time * cfg.rate)) + 1)
+        phi = sign * 2.0 * np.pi * smoothstep((fine - t0) / cfg.flip_time)[0]
+        rot = np.zeros((len(fine), 3))
+        rot[:, axis] = phi
+        base = np.stack([np.interp(fine, t, quat[:, i]) for i in range(4)], axis=1)
+        q = qt.multiply(qt.normalize(base), qt.from_rotvec(rot))
+        z_w = qt.rotate(q, np.array([0.0, 0.0, 1.0]))
+        a_base = np.stack([np.interp(fine, t, acc[:, i]) for i in range(3)], axis=1)
+        # the throttle goes from the flight's thrust to the flip's and back in the first and last fifth
+        ramp = smoothstep((fine - t0) / (0.2 * cfg.flip_time))[0] * smoothstep((t1 - fine) / (0.2 * cfg.flip_time))[0]
+        f_base = np.linalg.norm(a_base - GRAVITY_NED, axis=1)
+        da = GRAVITY_NED - (f_base + (thrust - f_base) * ramp)[:, None] * z_w - a_base
+        dv = np.vstack([np.zeros((1, 3)), np.cumsum(0.5 * (da[1:] + da[:-1]) * np.diff(fine)[:, None], axis=0)])
+        inside = (t >= t0) & (t <= t1)
+        for i in range(3):
+            extra_v[inside, i] += np.interp(t[inside], fine, dv[:, i])
+        extra_a[inside] += np.stack([np.interp(t[inside], fine, da[:, i]) for i in range(3)], axis=1)
+        k = np.flatnonzero(inside)
+        flip_q[k] = np.stack([np.interp(t[k], fine, q[:, i]) for i in range(4)], axis=1)
+        # the climb back: the velocity the flip left, taken away by a quintic step after it
+        lost = dv[-1]
+        dur = max(1.5, _PEAK * np.linalg.norm(lost) / cfg.max_acc)
+        back_v, back_a = smooth_steps(t, [t1], [dur], -lost[None, :])
+        after = t > t1
+        extra_v[after] += lost + back_v[after]
+        extra_a[after] += back_a[after]
+    return flip_q, vel + extra_v, acc + extra_a
+
+
+def thrust_attitude(acc_ned, yaw, vel_ned=None, rotor_drag=0.0):
     """Body->NED quaternions (N, 4) of a multicopter whose thrust (body -z) produces the specific force
-    ``acc_ned - g_ned`` and whose heading (body x projected on the horizontal) is ``yaw`` (N,) rad."""
+    ``acc_ned - g_ned`` and whose heading (body x projected on the horizontal) is ``yaw`` (N,) rad.  With
+    ``rotor_drag`` (1/s) and the NED velocity ``vel_ned`` (N, 3) m/s, part of the specific force is the rotors'
+    drag in their plane, ``-rotor_drag (v_bx, v_by, 0)`` in the body frame (``v_b = R^T v``), and the thrust
+    is the rest (solved by fixed-point iteration: the drag is a few percent of g)."""
     f = acc_ned - GRAVITY_NED
-    z_b = -f / np.linalg.norm(f, axis=1, keepdims=True)
     x_c = np.stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)], axis=1)
-    y_b = np.cross(z_b, x_c)
-    y_b /= np.linalg.norm(y_b, axis=1, keepdims=True)
-    x_b = np.cross(y_b, z_b)
-    return qt.from_rotation(Rotation.from_matrix(np.stack([x_b, y_b, z_b], axis=2)))
+
+    def frame(thrust_dir):
+        z_b = -thrust_dir / np.linalg.norm(thrust_dir, axis=1, keepdims=True)
+        y_b = np.cross(z_b, x_c)
+        y_b /= np.linalg.norm(y_b, axis=1, keepdims=True)
+        return np.stack([np.cross(y_b, z_b), y_b, z_b], axis=2)
+
+    R = frame(f)
+    if rotor_drag > 0 and vel_ned is not None:
+        for _ in range(6):
+            v_b = np.einsum("nji,nj->ni", R, vel_ned)
+            drag_b = -rotor_drag * v_b * np.array([1.0, 1.0, 0.0])
+            R = frame(f - np.einsum("nij,nj->ni", R, drag_b))
+    return qt.from_rotation(Rotation.from_matrix(R))
 
 
 def zoh_rates(t, quat):
@@ -367,7 +446,14 @@ def drone_trajectory(config: DroneConfig | None = None, rng=None) -> Trajectory:
     # drawn after everything else, so a flight without excitation is the one it was before the option existed
     exc_vel, exc_acc = _excitation(t, cfg, yaw, rng)
     vel, acc = vel + exc_vel, acc + exc_acc
-    quat = thrust_attitude(acc, yaw)
+    flips = _flips(t, cfg, rng)
+    quat = thrust_attitude(acc, yaw, vel, cfg.rotor_drag)
+    flip_q, vel, acc = _apply_flips(t, cfg, flips, quat, vel, acc)
+    if flip_q is not None:
+        # outside the flips the climb back's thrust sets the attitude; inside, the flip's
+        quat = thrust_attitude(acc, yaw, vel, cfg.rotor_drag)
+        inside = ~np.isnan(flip_q[:, 0])
+        quat[inside] = qt.normalize(flip_q[inside])
     omega = zoh_rates(t, quat)
     quat = qt.integrate(quat[0], omega[1:], np.diff(t))  # the exact ZOH integral (equal to rounding)
     segments = _rest_segments(t, cfg.initial_rest, [])

@@ -131,6 +131,54 @@ def test_drone_excitation_bursts_tilt_about_x_and_y_and_leave_the_rest_alone():
     np.testing.assert_allclose(burst.omega[~on], plain.omega[~on], atol=1e-4)  # a burst's edges start as tau^3
 
 
+def test_drone_flips_turn_a_full_turn_on_thrust_alone_and_climb_back():
+    """Flips (DroneConfig.flip_*): kinematics exact (the velocity is the flip's specific force integrated),
+    thrust the only specific force, a full turn about body x or y at the configured peak rate, the throttle
+    down to flip_thrust g, and the velocity the flip left taken back."""
+    cfg = DroneConfig(duration=90.0, flip_gap=(15.0, 25.0))
+    tr = drone_trajectory(cfg, rng=5)
+    _check_kinematics(tr, tol_acc=0.1)  # central differences of a turn at 20 rad/s
+    acc, _ = _specific_force(tr)
+    np.testing.assert_allclose(acc[:, :2], 0.0, atol=1e-4)
+    assert acc[:, 2].max() == pytest.approx(-cfg.flip_thrust * G, rel=1e-3)
+    peak = 15.0 / 8.0 * 2.0 * np.pi / cfg.flip_time
+    assert np.abs(tr.omega[:, :2]).max() == pytest.approx(peak, rel=0.02)
+    # against the same flight without flips (its draws are the same): until the climb back starts, the
+    # attitude is the flight's turned about body x or y, upside down mid-flip and back after a full turn
+    plain = drone_trajectory(dataclasses.replace(cfg, flip_gap=None), rng=5)
+    rel = qt.to_rotvec(qt.multiply(qt.conjugate(plain.quat), tr.quat))
+    angle = np.linalg.norm(rel, axis=1)
+    turning = angle > 0.1
+    edges = np.flatnonzero(np.diff(turning.astype(int)))
+    axes = []
+    for k0, k1 in zip(edges[::2] + 1, edges[1::2] + 1):
+        mid = k0 + int(np.argmax(angle[k0:k1]))
+        if angle[mid] < 1.0:
+            continue  # the climb back, whose horizontal part tilts the flight away from the plain one
+        assert angle[mid] == pytest.approx(np.pi, abs=0.1)  # the nearest sample to upside down, at ~20 rad/s
+        axis = int(np.argmax(np.abs(rel[mid])))
+        assert axis in (0, 1) and abs(rel[mid, 2]) < 0.05
+        assert (k1 - k0) / cfg.rate < cfg.flip_time
+        axes.append(axis)
+    assert len(axes) >= 3 and set(axes) == {0, 1}
+    assert np.abs(tr.velocity).max() < cfg.max_speed + 6.0 and np.abs(tr.velocity[-1]).max() < cfg.max_speed + 1e-6
+
+
+def test_drone_rotor_drag_is_read_by_the_accelerometer_in_the_rotor_plane():
+    """DroneConfig.rotor_drag: the accelerometer's x and y read -k v_b (body-frame velocity), the thrust the
+    rest along body z; the kinematics stay exact; without it (the default) the flight is the thrust-only one."""
+    k = 0.4
+    tr = drone_trajectory(DroneConfig(duration=120.0, rotor_drag=k), rng=6)
+    _check_kinematics(tr, tol_acc=0.01)
+    acc, _ = _specific_force(tr)
+    v_b = qt.rotate_inverse(tr.quat, tr.velocity)
+    np.testing.assert_allclose(acc[:, :2], -k * v_b[:, :2], atol=1e-6)
+    assert np.sqrt(np.mean(acc[:, :2] ** 2)) > 0.3 and np.all(acc[:, 2] < 0)
+    plain = drone_trajectory(DroneConfig(duration=120.0), rng=6)
+    np.testing.assert_array_equal(plain.quat, drone_trajectory(DroneConfig(duration=120.0, rotor_drag=0.0), rng=6).quat)
+    np.testing.assert_array_equal(plain.velocity, tr.velocity)  # the same manoeuvre, flown on a tilt that differs
+
+
 def test_drone_vibration_is_in_the_accelerometer_only():
     still = drone_trajectory(DroneConfig(duration=60.0), rng=3)
     shaky = drone_trajectory(DroneConfig(duration=60.0, vibration=0.5), rng=3)
