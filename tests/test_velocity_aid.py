@@ -3,7 +3,8 @@ measurement, the declination the aid's true-north frame needs, on simulated mult
 
 A multicopter's specific force is thrust along its body z, so without an aid its tilt is known only as far as
 the velocity prior bounds the velocity, and D's roll and pitch columns stay at their prior (bench/ekf_flights.py
---kinds drone); with the aid the tilt is observable at every time and D's diagonal is learnt.
+--kinds drone); with the aid the tilt is observable at every time and D's diagonal is learnt; with the rotors'
+drag in the accelerometer's x and y as well (a real multicopter's), every entry.
 """
 from __future__ import annotations
 
@@ -82,6 +83,26 @@ def test_ekf_learns_the_roll_and_pitch_columns_with_the_aid(flight):
     cal = e1.calibration
     x = np.concatenate([(e1.D - truth).ravel(), e1.b - flight.truth["gyro_bias"][-1]])
     assert x @ np.linalg.solve(cal.covariance, x) < chi2.ppf(0.999, 12)
+
+
+def test_rotor_drag_lets_the_aided_filter_learn_every_entry_of_D():
+    """A 10-min aided multicopter flight whose rotors' drag the accelerometer reads in their plane
+    (``DroneConfig.rotor_drag`` 0.4 1/s): |D - D_true|_F falls at least 3x (issue #11's target; measured 8.8x)
+    and every entry ends within 3.5 sigma (measured 1.05).  The same flight on thrust alone, whose accelerometer
+    never reads a force along its x and y axes, falls 2.4x: D's roll and pitch columns need those axes."""
+    ratios = {}
+    for drag in (0.4, 0.0):
+        rng = np.random.default_rng([0, 1])
+        truth = offset_calibration(rng)
+        log = simulate_flight(DroneConfig(duration=600.0, rotor_drag=drag), truth=truth, rng=rng, acc_bias=0.05,
+                              acc_scale=0.003, gnss_rate=5.0)
+        ekf, _ = _run(log, declination=DECLINATION)
+        true_d = log.meta["true_calibration"].matrix
+        ratios[drag] = np.linalg.norm(np.eye(3) - true_d) / np.linalg.norm(ekf.D - true_d)
+        if drag:
+            x = np.concatenate([(ekf.D - true_d).ravel(), ekf.b - log.truth["gyro_bias"][-1]])
+            assert np.abs(x / np.sqrt(np.diag(ekf.calibration.covariance))).max() < 3.5
+    assert ratios[0.4] >= 3.0 and ratios[0.4] > 2.0 * ratios[0.0], ratios
 
 
 def test_ekf_estimates_the_declination(flight):
