@@ -17,9 +17,12 @@ dt)``, the convention of :mod:`sim.flight` and of the EKF's propagation).
 * :func:`drone_trajectory` (:class:`DroneConfig`): a multicopter on the ground, then take-off and a sequence
   of velocity set points (hover, horizontal dashes, climbs, descents) reached by smooth accelerations of at most
   ``max_acc``, and yaw turns.  The attitude follows the acceleration as a multicopter's does: the thrust is along
-  body -z and is the only specific force (no drag), so body z points along ``g_ned - a`` and the heading is the
-  yaw set point; the body rate is the one that turns each sample's attitude into the next.  Airframe vibration
-  (``vibration``) adds a small oscillating translation on top, which the thrust direction does not follow.
+  body -z and, by default, is the only specific force, so body z points along ``g_ned - a`` and the heading is
+  the yaw set point; the body rate is the one that turns each sample's attitude into the next.  ``rotor_drag``
+  adds the rotors' drag in their plane (the accelerometer's x and y then read a force, as a real multicopter's
+  do; on thrust alone they never do, which leaves the body frame's heading and D's rotation about z to the
+  magnetometer).  Options: roll/pitch excitation bursts (``excitation_gap``), flips (``flip_gap``), airframe
+  vibration (``vibration``: a small oscillating translation on top, which the thrust direction does not follow).
 """
 from __future__ import annotations
 
