@@ -341,9 +341,8 @@ def _apply_flips(t, cfg: DroneConfig, flips, quat, vel, acc):
     """Put ``flips`` (:func:`_flips`) into a thrust-borne flight (attitude ``quat``, NED ``vel``, ``acc``
     from :func:`thrust_attitude`): during a flip the attitude is the flight's turned about the body axis by
     ``phi(t)`` (0 to 2 pi, quintic) and the specific force is ``-flip_thrust g`` along body z (ramped from and
-    back to the flight's), so the velocity
-    gains ``int (g_ned - T R e_z - acc) dt`` (integrated on a 20x finer grid), which a velocity step after the
-    flip takes back.  Returns (the flips' attitudes or None per sample, vel, acc) with the climb back added."""
+    back to the flight's body-frame one), so the velocity gains ``int (g_ned + R f_b - acc) dt`` (integrated on
+    a 20x finer grid), which a velocity step after the flip takes back.  Returns (the flips' attitudes or None per sample, vel, acc) with the climb back added."""
     if not flips:
         return None, vel, acc
     g = float(np.linalg.norm(GRAVITY_NED))
@@ -356,14 +355,15 @@ def _apply_flips(t, cfg: DroneConfig, flips, quat, vel, acc):
         phi = sign * 2.0 * np.pi * smoothstep((fine - t0) / cfg.flip_time)[0]
         rot = np.zeros((len(fine), 3))
         rot[:, axis] = phi
-        base = np.stack([np.interp(fine, t, quat[:, i]) for i in range(4)], axis=1)
-        q = qt.multiply(qt.normalize(base), qt.from_rotvec(rot))
-        z_w = qt.rotate(q, np.array([0.0, 0.0, 1.0]))
+        base = qt.normalize(np.stack([np.interp(fine, t, quat[:, i]) for i in range(4)], axis=1))
+        q = qt.multiply(base, qt.from_rotvec(rot))
         a_base = np.stack([np.interp(fine, t, acc[:, i]) for i in range(3)], axis=1)
-        # the throttle goes from the flight's thrust to the flip's and back in the first and last fifth
+        # the specific force goes from the flight's (body frame: thrust, and the rotors' drag if any) to the
+        # flip's thrust alone and back in the first and last fifth, so it is continuous at both ends
         ramp = smoothstep((fine - t0) / (0.2 * cfg.flip_time))[0] * smoothstep((t1 - fine) / (0.2 * cfg.flip_time))[0]
-        f_base = np.linalg.norm(a_base - GRAVITY_NED, axis=1)
-        da = GRAVITY_NED - (f_base + (thrust - f_base) * ramp)[:, None] * z_w - a_base
+        f_body = qt.rotate_inverse(base, a_base - GRAVITY_NED)
+        f_body = (1.0 - ramp)[:, None] * f_body + ramp[:, None] * np.array([0.0, 0.0, -thrust])
+        da = GRAVITY_NED + qt.rotate(q, f_body) - a_base
         dv = np.vstack([np.zeros((1, 3)), np.cumsum(0.5 * (da[1:] + da[:-1]) * np.diff(fine)[:, None], axis=0)])
         inside = (t >= t0) & (t <= t1)
         for i in range(3):
@@ -446,7 +446,7 @@ def drone_trajectory(config: DroneConfig | None = None, rng=None) -> Trajectory:
     yaw = yaw + rng.uniform(-np.pi, np.pi)
 
     vib_acc, vib_vel = _vibration(t, cfg.vibration, cfg.vibration_band, rng)
-    # drawn after everything else, so a flight without excitation is the one it was before the option existed
+    # the options' draws come last, so a flight without them draws what it would draw with them off
     exc_vel, exc_acc = _excitation(t, cfg, yaw, rng)
     vel, acc = vel + exc_vel, acc + exc_acc
     flips = _flips(t, cfg, rng)
