@@ -57,6 +57,7 @@ from initcal import GyroCalibration
 from initcal import quaternion as qt
 from sim.benchmark import (add_common_options, attitude_errors, calibration_nees, code_version, parallel_map,
                            report, run_refine, write_log_csv)
+from sim.consistency import calibration_error
 from sim.flight import offset_calibration, simulate_flight
 from sim.motion import DroneConfig, HandheldConfig
 from sim.sensors import FIELD_NED
@@ -99,7 +100,7 @@ def score(run, log, d0):
     world = log.truth["quat"] if log.has_vel else qt.multiply(Q_MAG_NED, log.truth["quat"])
     total, _, incl = attitude_errors(run.quat, world)
     nees = calibration_nees(run.matrix, run.bias, run.covariance, truth.matrix, b_end)
-    err = np.concatenate([(run.matrix - truth.matrix).ravel(), run.bias - b_end])
+    err = calibration_error(run.matrix, run.bias, truth.matrix, b_end)
     return FilterResult(0, d1, d0 / d1, total, incl, nees, run.seconds, z=err / np.sqrt(np.diag(run.covariance)))
 
 

@@ -25,6 +25,7 @@ from initcal import GyroCalibration
 from initcal.errors import InputError
 from initcal.units import G
 from sim.benchmark import write_log_csv
+from sim.consistency import calibration_error
 from sim.flight import offset_calibration, simulate_flight
 from sim.motion import DroneConfig
 from sim.sensors import FIELD_NED
@@ -100,7 +101,7 @@ def test_rotor_drag_lets_the_aided_filter_learn_every_entry_of_D():
         true_d = log.meta["true_calibration"].matrix
         ratios[drag] = np.linalg.norm(np.eye(3) - true_d) / np.linalg.norm(ekf.D - true_d)
         if drag:
-            x = np.concatenate([(ekf.D - true_d).ravel(), ekf.b - log.truth["gyro_bias"][-1]])
+            x = calibration_error(ekf.D, ekf.b, true_d, log.truth["gyro_bias"][-1])
             assert np.abs(x / np.sqrt(np.diag(ekf.calibration.covariance))).max() < 3.5
     assert ratios[0.4] >= 3.0 and ratios[0.4] > 2.0 * ratios[0.0], ratios
 
