@@ -87,6 +87,10 @@ def add_arguments(p):
                        ("--mag-disturbance", "magnetometer unit")):
         p.add_argument(name, type=float, default=None,
                        help=f"({what}) retired: the velocity and disturbance models replace it; accepted and ignored")
+    p.add_argument("--passes", type=int, default=4, metavar="N",
+                   help="filter the log up to N times, each pass linearised about the previous pass's D with the "
+                        "start's prior, until a pass moves no parameter by 0.3 sigma (estimator.relinearize; "
+                        "default 4; 1: the online filter's single pass)")
     p.add_argument("--smoother", action="store_true",
                    help="after the EKF, solve the batch smoother (estimator.smoother) from the EKF's trajectory; "
                         "CAL2.json and ATT.csv then hold the smoother's answer (the EKF's model and --mag)")
@@ -121,6 +125,7 @@ def run(args):
     import numpy as np
 
     from estimator import PROFILES, EKFOptions, GyroCalEKF, noise_from_rest
+    from estimator.relinearize import run_relinearized
     from estimator.config import (NOMINAL_CROSS_STD, NOMINAL_SCALE_STD, factory_prior, still_offset,
                                   stuck_time_for)
     from initcal.errors import InputError, UnobservableError
@@ -138,6 +143,8 @@ def run(args):
         raise InputError(f"--update-rate {args.update_rate}: must be positive")
     if args.nominal_scale is not None and not args.nominal_scale > 0:
         raise InputError(f"--nominal-scale {args.nominal_scale}: must be positive")
+    if args.passes < 1:
+        raise InputError(f"--passes {args.passes}: must be at least 1")
     init = None
     if args.init:
         try:
@@ -239,8 +246,8 @@ def run(args):
                        gyro_stuck_time=stuck_time_for(log.gyro, rest))
     if log.has_vel:
         _check_aid_frame(args, log, start, noise, ekf_options)
-    ekf = GyroCalEKF(start, noise, rate=log.rate, **ekf_options)
-    res = ekf.run(log)
+    run = run_relinearized(log, start, noise, max_passes=args.passes, **ekf_options)
+    ekf, res = run.ekf, run.result
     if not res["acc_used"].any():
         raise UnobservableError(f"{args.log}: no accelerometer update: the log is shorter than one update "
                                 f"interval after the start-up", parameters=[], reasons=["too short"])
@@ -249,7 +256,7 @@ def run(args):
               f"({ekf.n_updates['gyro_stuck']} samples, after {ekf.options.gyro_stuck_time} s of it: a stuck "
               f"channel): its rate was taken as unknown there, and those intervals do not change D or b",
               file=sys.stderr)
-    cal = ekf.calibration
+    cal = run.calibration
     start_std = GyroCalEKF(start, noise).calibration.std
     shrink = cal.std / start_std
     counts = ekf.n_updates
