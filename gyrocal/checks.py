@@ -450,7 +450,20 @@ def new_readings(x):
     return np.all(np.isfinite(x), axis=1) & ~repeats_previous(x)
 
 
-def magnetometer_lag(t, omega, mag, max_lag=0.1, window=0.05, norm_band=0.1):
+def _most_rotation(t, omega, span):
+    """Row slice of the ``span`` s of the log (t s, omega (N, 3) rad/s) through which the gyro turns the most (the
+    whole log when it is shorter)."""
+    if t[-1] - t[0] <= span:
+        return slice(0, len(t))
+    rate = np.linalg.norm(np.nan_to_num(omega), axis=1)
+    turned = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t))])
+    end = np.searchsorted(t, t + span, side="right") - 1
+    starts = np.flatnonzero(t + span <= t[-1])
+    best = int(starts[np.argmax(turned[end[starts]] - turned[starts])])
+    return slice(best, int(end[best]) + 1)
+
+
+def magnetometer_lag(t, omega, mag, max_lag=0.1, window=0.05, norm_band=0.1, span=300.0):
     """How late the magnetometer's samples are against the gyro's, s (positive: a field sample stamped ``t`` was
     measured at ``t - lag``; a magnetometer's own low-pass filter and sampling make it lag by milliseconds),
     from the field's turning in the body frame.
@@ -469,10 +482,15 @@ def magnetometer_lag(t, omega, mag, max_lag=0.1, window=0.05, norm_band=0.1):
     windows used)``; NaN lag when there are fewer than 50 windows, the best lag is at the grid's edge, its
     1-sigma is above a fifth of ``max_lag`` or the kinematics explain less than a fifth of the windows' field
     changes (too little rotation to tell: at rest, where the changes are the sensor's noise, 2 %; BROAD's trials
-    0.24-0.96)."""
+    0.24-0.96).  A log longer than ``span`` s is measured on the ``span`` s through which the gyro turns most: the
+    lag is the hardware's, one constant, and a 1-hour log took 1.6 s of the command's 5 (BROAD's trials, 3-4
+    min, are measured whole)."""
     t = np.asarray(t, dtype=float)
     omega = np.asarray(omega, dtype=float)
     mag = np.asarray(mag, dtype=float)
+    if len(t) > 1:
+        part = _most_rotation(t, omega, span)
+        t, omega, mag = t[part], omega[part], mag[part]
     have = new_readings(mag)
     if have.sum() < 100 or len(t) < 100:
         return float("nan"), float("nan"), 0

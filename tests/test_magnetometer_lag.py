@@ -106,3 +106,16 @@ def test_refine_applies_the_estimated_delay(flight, tmp_path, capsys):
                  "--mag-delay", "soon"]) == 2
     assert "--mag-delay soon: must be auto or a number of seconds" in capsys.readouterr().err
     assert not (tmp_path / "c1.json").exists()
+
+
+def test_a_long_log_is_measured_where_it_turns_most(flight):
+    """A log longer than the span (here 60 s of a 2-min flight followed by 2 min of rest) is measured on the span
+    through which the gyro turns most: the same lag as from the moving part alone, and the rest does not enter."""
+    n = len(flight.t)
+    t = np.concatenate([flight.t, flight.t[-1] + flight.t[1:]])
+    rates = np.vstack([_rates(flight), np.zeros((n - 1, 3))])
+    mag = np.vstack([_delayed(flight, 0.015), np.repeat(_delayed(flight, 0.015)[-1:], n - 1, axis=0)])
+    mag[n:] += np.random.default_rng(0).normal(0.0, 0.5, (n - 1, 3))  # a field at rest: its noise only
+    est, sigma, windows = magnetometer_lag(t, rates, mag, span=60.0)
+    assert 900 < windows < 1300  # 60 s of 0.05-s windows, not the log's 240 s
+    assert abs(est - 0.015) < 2.0e-3 and abs(est - 0.015) < 3 * sigma + 2e-4, (est, sigma)
