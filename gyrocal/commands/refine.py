@@ -3,9 +3,9 @@
 Runs the augmented-state EKF (:class:`estimator.GyroCalEKF`) over a flight or hand-held log: attitude and
 velocity from gyro, accelerometer and (when the log has mx,my,mz) magnetometer, with the gyro's matrix D and
 bias b refined online; the log is then filtered again about the previous pass's D, the start's prior moved back,
-until a pass confirms the one before (``--passes``, :mod:`estimator.relinearize`).  CAL2.json has the schema of ``gyrocal calibrate`` (method "ekf" or "smoother",
-covariance = the final 12x12 block of the estimator that wrote it); ATT.csv has the header ``t,qw,qx,qy,qz``
-(body->NED, scalar first, t in s).
+until a pass confirms the one before (``--passes``, :mod:`estimator.relinearize`).  CAL2.json has the schema of
+``gyrocal calibrate`` (method "ekf" or "smoother", covariance = the final 12x12 block of the estimator that wrote
+it); ATT.csv has the header ``t,qw,qx,qy,qz`` (body->NED, scalar first, t in s).
 
 Defaults are the estimator's own (:class:`estimator.NoiseConfig`, the "handheld" profile, or "vehicle" for a
 PX4 ULog, a flight controller's log, or a log whose specific force stays along the body while the gyro tilts it,
