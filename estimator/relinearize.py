@@ -9,14 +9,14 @@ Pass ``k`` starts the same filter from the same prior covariance ``P0`` but cent
 the prior that pass used is then moved back to the start's ``D0`` exactly as a linear-Gaussian posterior
 moves with its prior mean::
 
-    x = x_k + P_k[:, D] P0^-1 [D0 - D_{k-1}; 0]        (x = (vec D, b), row-major; P_k its 12 x 12 covariance)
+    x = x_k + P_k P0^-1 [vec(D0 - D_{k-1}); 0]      (x = (vec D, b), row-major; P_k, P0 12 x 12 covariances)
 
 so the log's information is counted once and the prior is the start's (a direction the log does not inform
 returns to D0, one it informs keeps the log's value).  Passes stop when no parameter of ``x`` moved by more
 than ``tol`` of its 1-sigma from the pass before (the answer is then that pass before, which the last one only
 confirms), or after ``max_passes``.  This is Gauss-Newton on the
-calibration with the EKF as the linear solver; the attitudes returned are the last pass's (filtered about
-``D_{k-1}``).  The online filter (:class:`estimator.ekf.GyroCalEKF` fed sample by sample) cannot do this: it
+calibration with the EKF as the linear solver; the attitudes returned are those of the pass the answer is from
+(filtered about its ``D_{k-1}``).  The online filter (:class:`estimator.ekf.GyroCalEKF` fed sample by sample) cannot do this: it
 is for logs.
 """
 from __future__ import annotations
