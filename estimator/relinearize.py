@@ -25,7 +25,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from initcal.model import GyroCalibration
+from initcal.model import GyroCalibration, parameter_vector
 
 from .config import NoiseConfig
 from .ekf import EKFResult, GyroCalEKF
@@ -35,9 +35,9 @@ from .ekf import EKFResult, GyroCalEKF
 class RelinearizedRun:
     """The outcome of :func:`run_relinearized`.
 
-    ekf: the last pass's filter (its counters, reference field, accelerometer estimates ...);
+    ekf: the filter of the pass the answer is from (its counters, reference field, accelerometer estimates ...);
     result: its :class:`EKFResult` (attitudes, histories);
-    calibration: (D, b) with the prior moved back to the start (formula in the module docstring) and the last
+    calibration: (D, b) with the prior moved back to the start (formula in the module docstring) and that
         pass's 12 x 12 covariance, the filter's diagnostics, ``method`` "ekf";
     moves: per pass after the first, the largest change of a parameter of (vec D, b) from the previous pass,
         in its 1-sigma (the convergence measure); CAL.json's diagnostics ``passes`` (run), ``pass_used`` (the
@@ -50,22 +50,24 @@ class RelinearizedRun:
     moves: list = field(default_factory=list)
 
 
-def _vector(cal):
-    return np.concatenate([np.asarray(cal.matrix, dtype=float).ravel(), np.asarray(cal.bias, dtype=float)])
-
-
 def prior_moved_back(cal_k: GyroCalibration, lin_matrix, start: GyroCalibration):
     """(vec D, b) of a pass whose prior on D was centred on ``lin_matrix`` (3 x 3, output unit per rad/s) with the
-    start's covariance, moved to the start's prior mean ``start.matrix``: ``x_k + P_k[:, :9] (P0^-1 d)`` with
-    ``d = [vec(D0 - lin); 0]`` (12,)."""
+    start's covariance, moved to the start's prior mean ``start.matrix``: ``x_k + P_k P0^-1 d`` with ``d = [vec(D0 - lin); 0]``
+    (12,)."""
     P0 = np.asarray(start.covariance, dtype=float)
     d = np.concatenate([(np.asarray(start.matrix, dtype=float) - np.asarray(lin_matrix, dtype=float)).ravel(),
                         np.zeros(3)])
-    return _vector(cal_k) + np.asarray(cal_k.covariance, dtype=float) @ np.linalg.solve(P0, d)
+    return parameter_vector(cal_k.matrix, cal_k.bias) + np.asarray(cal_k.covariance, dtype=float) @ np.linalg.solve(P0, d)
 
 
-def run_relinearized(log, start: GyroCalibration, noise: NoiseConfig | None = None, max_passes: int = 3,
-                     tol: float = 0.3, **ekf_options) -> RelinearizedRun:
+#: passes at most, and the convergence tolerance (a pass that moves no parameter of (D, b) by this many of its
+#: 1-sigma confirms the one before): ``gyrocal refine``'s defaults
+MAX_PASSES = 4
+TOL_SIGMA = 0.3
+
+
+def run_relinearized(log, start: GyroCalibration, noise: NoiseConfig | None = None, max_passes: int = MAX_PASSES,
+                     tol: float = TOL_SIGMA, **ekf_options) -> RelinearizedRun:
     """Filter ``log`` (an :class:`initcal.imulog.ImuLog`; frames and units as :class:`GyroCalEKF`'s) from
     ``start`` (D0, b0 and their 12 x 12 prior covariance, which must be given), relinearised up to ``max_passes``
     times (1: the plain EKF); ``tol`` (in 1-sigma) ends the passes early.  ``ekf_options``: as for
@@ -77,7 +79,7 @@ def run_relinearized(log, start: GyroCalibration, noise: NoiseConfig | None = No
     ekf = GyroCalEKF(start, noise, rate=log.rate, **ekf_options)
     res = ekf.run(log)
     cal = ekf.calibration
-    x = _vector(cal)
+    x = parameter_vector(cal.matrix, cal.bias)
     moves, used = [], 1
     for k in range(2, max_passes + 1):
         lin = np.asarray(cal.matrix, dtype=float)

@@ -107,3 +107,12 @@ def test_refine_refuses_fewer_than_one_pass(tmp_path, capsys, bad):
     assert main(["refine", str(path), "--out", str(out), "--passes", bad]) == 2
     assert f"--passes {bad}: must be at least 1" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_refine_help_states_the_estimators_defaults(capsys):
+    from estimator.relinearize import MAX_PASSES, TOL_SIGMA
+
+    with pytest.raises(SystemExit):
+        main(["refine", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"by {TOL_SIGMA} sigma" in text and f"default {MAX_PASSES};" in text

@@ -88,7 +88,8 @@ def add_arguments(p):
                        ("--mag-disturbance", "magnetometer unit")):
         p.add_argument(name, type=float, default=None,
                        help=f"({what}) retired: the velocity and disturbance models replace it; accepted and ignored")
-    p.add_argument("--passes", type=int, default=4, metavar="N",
+    # default None: estimator.relinearize.MAX_PASSES (the estimator is not imported for --help)
+    p.add_argument("--passes", type=int, default=None, metavar="N",
                    help="filter the log up to N times, each pass linearised about the previous pass's D with the "
                         "start's prior, until a pass moves no parameter by 0.3 sigma (estimator.relinearize; "
                         "default 4; 1: the online filter's single pass)")
@@ -125,8 +126,7 @@ def run(args):
 
     import numpy as np
 
-    from estimator import PROFILES, EKFOptions, GyroCalEKF, noise_from_rest
-    from estimator.relinearize import run_relinearized
+    from estimator import PROFILES, EKFOptions, GyroCalEKF, noise_from_rest, run_relinearized
     from estimator.config import (NOMINAL_CROSS_STD, NOMINAL_SCALE_STD, factory_prior, still_offset,
                                   stuck_time_for)
     from initcal.errors import InputError, UnobservableError
@@ -144,7 +144,7 @@ def run(args):
         raise InputError(f"--update-rate {args.update_rate}: must be positive")
     if args.nominal_scale is not None and not args.nominal_scale > 0:
         raise InputError(f"--nominal-scale {args.nominal_scale}: must be positive")
-    if args.passes < 1:
+    if args.passes is not None and args.passes < 1:
         raise InputError(f"--passes {args.passes}: must be at least 1")
     init = None
     if args.init:
@@ -247,7 +247,8 @@ def run(args):
                        gyro_stuck_time=stuck_time_for(log.gyro, rest))
     if log.has_vel:
         _check_aid_frame(args, log, start, noise, ekf_options)
-    run = run_relinearized(log, start, noise, max_passes=args.passes, **ekf_options)
+    passes = {} if args.passes is None else {"max_passes": args.passes}
+    run = run_relinearized(log, start, noise, **passes, **ekf_options)
     ekf, res = run.ekf, run.result
     if not res["acc_used"].any():
         raise UnobservableError(f"{args.log}: no accelerometer update: the log is shorter than one update "
