@@ -27,7 +27,7 @@ import numpy as np
 
 from initcal.model import GyroCalibration, parameter_vector
 
-from .config import NoiseConfig
+from .config import NoiseConfig, factory_prior
 from .ekf import EKFResult, GyroCalEKF
 
 
@@ -69,11 +69,11 @@ TOL_SIGMA = 0.3
 def run_relinearized(log, start: GyroCalibration, noise: NoiseConfig | None = None, max_passes: int = MAX_PASSES,
                      tol: float = TOL_SIGMA, **ekf_options) -> RelinearizedRun:
     """Filter ``log`` (an :class:`initcal.imulog.ImuLog`; frames and units as :class:`GyroCalEKF`'s) from
-    ``start`` (D0, b0 and their 12 x 12 prior covariance, which must be given), relinearised up to ``max_passes``
-    times (1: the plain EKF); ``tol`` (in 1-sigma) ends the passes early.  ``ekf_options``: as for
-    :class:`GyroCalEKF`.  Returns :class:`RelinearizedRun`."""
+    ``start`` (D0, b0 and their 12 x 12 prior covariance; none: :func:`estimator.factory_prior` about D0, as
+    :class:`GyroCalEKF` takes it), relinearised up to ``max_passes`` times (1: the plain EKF); ``tol`` (in 1-sigma)
+    ends the passes early.  ``ekf_options``: as for :class:`GyroCalEKF`.  Returns :class:`RelinearizedRun`."""
     if start.covariance is None:
-        raise ValueError("run_relinearized: the start needs its prior covariance (12 x 12)")
+        start = replace(start, covariance=factory_prior(start.matrix))
     if max_passes < 1:
         raise ValueError(f"run_relinearized: max_passes must be at least 1, not {max_passes}")
     ekf = GyroCalEKF(start, noise, rate=log.rate, **ekf_options)

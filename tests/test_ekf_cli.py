@@ -68,6 +68,28 @@ def test_refine_without_init_starts_from_nominal(session, capsys):
     assert capsys.readouterr().out == ""
 
 
+@pytest.mark.parametrize("unit, scale, rel_std", [("rad/s", 1.0, 0.005), ("counts", 30.0, 0.05)])
+def test_an_init_without_covariance_starts_from_the_prior_its_unit_implies(session, tmp_path, capsys,
+                                                                           unit, scale, rel_std):
+    """A hand-written CAL.json ("covariance": null): a rad/s gyro's D starts with the factory prior
+    (estimator.FACTORY_SCALE_STD), a counts gyro's with a datasheet's tolerance (NOMINAL_SCALE_STD), said on
+    stderr; std_ratio_to_start is against that prior."""
+    d, log, _, _ = session
+    short = tmp_path / "short.csv"
+    part = log.slice(0, 3000)
+    part.gyro = part.gyro * scale
+    write_csv(part, short)
+    init = tmp_path / "hand.json"
+    init.write_text(GyroCalibration(np.eye(3) * scale, np.zeros(3), None, unit=unit, method="datasheet").to_json())
+    assert main(["refine", str(short), "--init", str(init), "--out", str(tmp_path / "r.json"),
+                 *(["--gyro-unit", "counts"] if unit == "counts" else [])]) == 0
+    err = capsys.readouterr().err
+    assert f"--init {init} has no covariance: D and b start with" in err
+    cal = GyroCalibration.load(tmp_path / "r.json")
+    start_std = cal.std / np.asarray(cal.diagnostics["std_ratio_to_start"])
+    np.testing.assert_allclose(start_std[[0, 4, 8]], rel_std * scale, rtol=1e-9)
+
+
 def test_retired_options_are_accepted_with_a_warning(session, tmp_path, capsys):
     d, _, _, _ = session
     short = tmp_path / "short.csv"

@@ -116,3 +116,17 @@ def test_refine_help_states_the_estimators_defaults(capsys):
         main(["refine", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert f"by {TOL_SIGMA} sigma" in text and f"default {MAX_PASSES};" in text
+
+
+def test_a_start_without_covariance_takes_the_factory_prior_as_the_filter_does():
+    """``run_relinearized`` takes a start without covariance as :class:`GyroCalEKF` does (the factory prior
+    about its D), so a hand-written calibration runs through both alike."""
+    from estimator import factory_prior
+
+    log, _ = _log(0.1 * ERR, 5.0, seed=9)
+    bare = GyroCalibration(np.eye(3), np.zeros(3), None)
+    with_prior = GyroCalibration(np.eye(3), np.zeros(3), factory_prior(np.eye(3)))
+    a = run_relinearized(log, bare, max_passes=2, tol=0.0).calibration
+    b = run_relinearized(log, with_prior, max_passes=2, tol=0.0).calibration
+    np.testing.assert_array_equal(a.vector, b.vector)
+    np.testing.assert_array_equal(a.covariance, b.covariance)

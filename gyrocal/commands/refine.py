@@ -126,7 +126,7 @@ def run(args):
 
     import numpy as np
 
-    from estimator import PROFILES, EKFOptions, GyroCalEKF, noise_from_rest, run_relinearized
+    from estimator import PROFILES, EKFOptions, noise_from_rest, run_relinearized
     from estimator.config import (NOMINAL_CROSS_STD, NOMINAL_SCALE_STD, factory_prior, still_offset,
                                   stuck_time_for)
     from initcal.errors import InputError, UnobservableError
@@ -234,6 +234,15 @@ def run(args):
                       f"starts from {where_b} {np.round(b0, 1).tolist()} counts (1-sigma {sig_b:.1f}); a log "
                       f"that starts still, or --init CAL.json, does better", file=sys.stderr)
         init = GyroCalibration(D0, b0, cov, unit=unit, method="nominal")
+    elif init.covariance is None:
+        # a hand-written CAL.json: a counts gyro's matrix is then a datasheet's scale, a rad/s one a trimmed part's
+        datasheet = init.unit == "counts"
+        init = dataclasses.replace(init, covariance=factory_prior(init.matrix, NOMINAL_SCALE_STD, NOMINAL_CROSS_STD)
+                                   if datasheet else factory_prior(init.matrix))
+        if not args.quiet:
+            print(f"gyrocal: note: --init {args.init} has no covariance: D and b start with "
+                  + ("a datasheet's tolerance (estimator.config.NOMINAL_SCALE_STD)" if datasheet else
+                     "the MEMS factory prior (estimator.factory_prior)"), file=sys.stderr)
     start = init
     log, mag_lag = _magnetometer_delay(args, log, start)
     mag = log.mag if args.mag != "off" else None
@@ -259,7 +268,7 @@ def run(args):
               f"channel): its rate was taken as unknown there, and those intervals do not change D or b",
               file=sys.stderr)
     cal = run.calibration
-    start_std = GyroCalEKF(start, noise).calibration.std
+    start_std = start.std
     shrink = cal.std / start_std
     counts = ekf.n_updates
     cal.diagnostics.update({
