@@ -125,6 +125,14 @@ class NoiseConfig:
     stuck_rate_std: rad/s, 1-sigma of the rate a stuck gyro axis (``EKFOptions.gyro_stuck_time``) no longer reads,
         independent between update intervals: an order of magnitude of a hand's or a vehicle's rotation rate
         (the simulated hand-held motion's is 0.6 rad/s RMS per axis), not fitted;
+    shock_rate: rad/s; a gyro sample out of line with both its neighbours (``x - (before + after) / 2`` on an
+        axis) by more than this is a shock, a tap's ringing or a glitch on the bus, whose one sample does not
+        stand for its interval's rotation: that rotation is unknown by the excursion and the interval changes
+        neither D nor b (:func:`estimator.core.shock_axis`; 0: no test).  Smooth motion stays far inside it at
+        every rate seen: at most 0.51 rad/s on BROAD's tuning trials (07, fast rotation, 285 Hz) against 5.7 on
+        its tapping trial 25, where 5 samples exceed 2; on data not looked at when it was chosen, at most 1.29
+        on BROAD's other untapped trials (06), 1.25 on the x-io hand-held log (100 Hz), 0.62 on the Xsens
+        session (100 Hz), 0.42 on a PX4 flight (250 Hz), and 4.2 on BROAD's other tapping trial 24;
     zupt_std: velocity at a detected rest, m/s (the smoother's zero-velocity term; the EKF's only with
         ``EKFOptions.rest_zero_velocity``); 0: none (a vehicle cruising steadily looks like a rest to an IMU:
         its velocity is not zero);
@@ -160,6 +168,7 @@ class NoiseConfig:
     rest_quant_std: float = 0.0
     sat_excess: float = 0.5
     stuck_rate_std: float = 1.0
+    shock_rate: float = 2.0
     zupt_std: float = 0.02
     gravity: float = 9.80665
     mag_gate_rel: float = 0.15

@@ -149,6 +149,9 @@ _FIELDS = [
     # a stuck gyro axis: the previous raw sample, each axis's run of exact repeats while another axis changed,
     # and the open interval's count of stuck samples per axis
     ("stuck_prev", 3), ("stuck_run", 3), ("stuck_iv", 3),
+    # a gyro shock (a sample out of line with both neighbours): the two raw samples before this one, how many
+    # of them are held (0-2)
+    ("shock_prev", 6), ("shock_held", 1),
     # magnetic reference (NED vectors, magnetometer unit) and disturbance bookkeeping (s)
     ("mag_ref", 3), ("mag_home", 3), ("mag_cand", 3), ("mag_cand_time", 1), ("mag_reject_time", 1), ("mag_disagree_time", 1),
     ("mag_disturbed", 1), ("mag_clearing", 1), ("mag_clear_time", 1),
@@ -162,6 +165,7 @@ _FIELDS = [
     ("n_samples", 1), ("n_intervals", 1), ("n_acc", 1), ("n_acc_downweighted", 1), ("n_mag", 1),
     ("n_mag_rejected", 1), ("n_mag_forced", 1), ("n_rest", 1), ("n_mag_new_ref", 1), ("n_mag_offsets", 1), ("n_vel", 1),
     ("n_vel_downweighted", 1), ("n_vel_unreferenced", 1), ("n_gyro_clipped", 1), ("n_gyro_stuck", 1),
+    ("n_gyro_shock", 1),
     # outcome of the last closed interval
     ("last_acc_y", 3), ("last_acc_nis", 1), ("last_mag_y", 3), ("last_mag_nis", 1), ("last_vel_nis", 1), ("last_flags", 1),
     ("last_S", 9),
@@ -182,7 +186,7 @@ PARAMS = ["gyro_noise", "matrix_rw", "bias_rw", "acc_noise", "acc_bias", "vel_st
           "init_heading_std", "max_open_time", "mag_learns_matrix", "mag_heading_th", "mag_heading_reject_time", "mag_bad_share", "motion_tau",
           "acc_offset_rw", "gap_ang_acc", "nominal_dt", "vel_aid_std", "declination", "declination_std", "aid_heading_hold", "align_heading_std", "mag_clear_time", "mag_offset",
           "acc_offset_hold", "rest_quant_std", "sat_lo_x", "sat_lo_y", "sat_lo_z", "sat_hi_x", "sat_hi_y",
-          "sat_hi_z", "sat_excess", "stuck_n", "stuck_rate_std"]
+          "sat_hi_z", "sat_excess", "stuck_n", "stuck_rate_std", "shock_raw"]
 PI = {name: i for i, name in enumerate(PARAMS)}
 N_PARAMS = len(PARAMS)
 
@@ -300,6 +304,35 @@ def gap_rotation_std(dt, dn, ang_acc):
     if dt <= 1.5 * dn:
         return 0.0
     return min(0.5 * ang_acc * (dt * dt - dn * dn), 0.5)
+
+
+@njit(cache=_CACHE)
+def shock_axis(before, x, after, th):
+    """Output unit: how far the raw sample ``x`` of one axis lies out of line with its neighbours ``before``
+    and ``after`` (``x - (before + after) / 2``) where that exceeds ``th`` in size (output unit), else 0; ``th``
+    <= 0: never.  Smooth motion keeps a sample within a fraction of a rad/s of its neighbours' mean at any
+    usual rate (``NoiseConfig.shock_rate``); a shock (a tap's ringing, a glitch on the bus) puts one sample
+    far out and the next back, and the one sample does not stand for its interval's rotation.  Shared by the
+    EKF and the smoother (:func:`shock_excursions`)."""
+    d = x - 0.5 * (before + after)
+    if th > 0.0 and abs(d) > th:
+        return d
+    return 0.0
+
+
+def shock_excursions(gyro, t, th, nominal_dt):
+    """(N, 3) output unit: :func:`shock_axis` of every raw sample of ``gyro`` (N, 3) against its neighbours,
+    0 for the first and last sample and for a sample next to a gap (a step over 1.5 ``nominal_dt``; ``t`` (N,)
+    s): the smoother's view of the shocks the EKF finds sample by sample (it finds sample k's at sample k + 1)."""
+    g = np.asarray(gyro, dtype=float)
+    out = np.zeros(g.shape)
+    if th <= 0.0 or len(g) < 3:
+        return out
+    d = g[1:-1] - 0.5 * (g[:-2] + g[2:])
+    steps = np.diff(np.asarray(t, dtype=float))
+    ok = (steps[:-1] <= 1.5 * nominal_dt) & (steps[1:] <= 1.5 * nominal_dt)
+    out[1:-1] = np.where((np.abs(d) > th) & ok[:, None], d, 0.0)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- per sample
@@ -463,6 +496,28 @@ def predict(s, p, u0, u1, u2, dt):
                     na = _column_norm(A, i)
                     if na > 0.0 and one * k1 < 0.5:
                         _add_column_noise(Qa, A, i, one * one * (k1 * k1 - k0 * k0) / (na * na))
+        # a shock: the previous raw sample out of line with both its neighbours (shock_axis): its rotation is
+        # unknown along its excursion and by as much (at most the error state's linear range, 0.5 rad), and the
+        # interval changes neither D nor b
+        if s[O_shock_held] >= 2.0 and dt <= 1.5 * p[P_nominal_dt]:
+            hit = False
+            x = np.zeros(3)
+            for i in range(3):
+                before, prev = s[O_shock_prev + i], s[O_shock_prev + 3 + i]
+                if shock_axis(before, prev, u[i], p[P_shock_raw]) != 0.0:
+                    hit = True
+                x[i] = prev - 0.5 * (before + u[i])
+            if hit:
+                r = A @ x
+                nr = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+                if nr > 0.5:
+                    r *= 0.5 / nr
+                for a in range(3):
+                    for c in range(3):
+                        Qa[a * 3 + c] += r[a] * r[c]
+            if hit:
+                s[O_sat_n] += 1.0
+                s[O_n_gyro_shock] += 1.0
         # a gap in the samples: the rate over it is held, and the rotation it hides is uncertain in every
         # direction (world frame)
         sg = gap_rotation_std(dt, p[P_nominal_dt], p[P_gap_ang_acc])
@@ -477,6 +532,11 @@ def predict(s, p, u0, u1, u2, dt):
         s[O_gyro_sum + 2] += u2
     else:
         s[O_init_time] += dt  # the start-up window's clock
+    # the last two raw samples, for the shock test at the next (a gap starts the pair again)
+    sp = s[O_shock_prev:O_shock_prev + 6]
+    sp[0], sp[1], sp[2] = sp[3], sp[4], sp[5]
+    sp[3], sp[4], sp[5] = u0, u1, u2
+    s[O_shock_held] = 1.0 if dt > 1.5 * p[P_nominal_dt] else min(s[O_shock_held] + 1.0, 2.0)
     dw, dx, dy, dz = rotvec_quat(w0 * dt, w1 * dt, w2 * dt)
     quat_mul_into(q, q[0], q[1], q[2], q[3], dw, dx, dy, dz)
     s[O_acc_since] += dt

@@ -37,11 +37,11 @@ from . import core
 from .config import (DECLINATION_GIVEN_STD_DEG, EKFOptions, NoiseConfig, acc_matrix_prior, config_from_dict,
                      factory_prior)
 
-STATE_VERSION = 14
+STATE_VERSION = 15
 #: the kernel's counters: CAL.json's diagnostics under these names, ``n_updates`` without the ``n_``
 _COUNTERS = ("n_samples", "n_intervals", "n_acc", "n_acc_downweighted", "n_mag", "n_mag_rejected", "n_mag_forced",
              "n_rest", "n_mag_new_ref", "n_mag_offsets", "n_vel", "n_vel_downweighted", "n_vel_unreferenced",
-             "n_gyro_clipped", "n_gyro_stuck")
+             "n_gyro_clipped", "n_gyro_stuck", "n_gyro_shock")
 #: fields of the kernel state that describe the last interval's outcome (outputs, not needed to resume)
 _OUTCOME = {"last_acc_y", "last_acc_nis", "last_mag_y", "last_mag_nis", "last_vel_nis", "last_flags", "last_S"}
 
@@ -183,6 +183,7 @@ class GyroCalEKF(ExtendedKalmanFilter):
             mag_bad_share=o.mag_bad_share, mag_clear_time=o.mag_clear_time, mag_offset=float(o.mag_offset), motion_tau=n.motion_tau, acc_offset_rw=n.acc_offset_rw,
             acc_offset_hold=n.acc_offset_hold, rest_quant_std=n.rest_quant_std, sat_excess=n.sat_excess,
             stuck_n=core.stuck_samples(o.gyro_stuck_time, self.rate), stuck_rate_std=n.stuck_rate_std,
+            shock_raw=n.shock_rate * float(np.mean(np.abs(np.diag(self.D)))),
             **rail_params(o.gyro_rails),
             gap_ang_acc=n.gap_ang_acc, nominal_dt=1.0 / self.rate, vel_aid_std=n.vel_aid_std,
             declination=math.radians(o.declination or 0.0), aid_heading_hold=math.radians(o.aid_heading_hold),

@@ -73,7 +73,7 @@ from initcal.imulog import ImuLog
 from initcal.model import GyroCalibration
 
 from .config import EKFOptions, NoiseConfig, acc_prior, acc_prior_information, factory_prior
-from .core import gap_rotation_std, stuck_mask, stuck_samples
+from .core import gap_rotation_std, shock_excursions, stuck_mask, stuck_samples
 from .ekf import GyroCalEKF, rail_params
 from .preintegration import (aid_at_knots, chart, chart_inv, initial_attitude, initial_velocity, knot_indices,
                              knot_windows, preintegrate, rest_intervals, spread, velocity_increments, window_mean)
@@ -261,7 +261,10 @@ class _Grid:
     and the same through the interval's samples; the EKF also carries it across intervals of one run);
     ``stuck_var`` (K-1,) rad^2, the variance of the rotation its stuck gyro samples hide (``stuck`` (N, 3),
     :func:`estimator.core.stuck_mask`: each axis's rate unknown, ``NoiseConfig.stuck_rate_std``, the same
-    through the interval's samples and independent between intervals and axes, as the EKF's)."""
+    through the interval's samples and independent between intervals and axes, as the EKF's); ``shock_var``
+    (K-1,) (output unit s)^2, that of the rotation its shocked samples hide (``shocks`` (N, 3) output unit,
+    :func:`estimator.core.shock_excursions`: each such sample's rotation unknown by its excursion, as the
+    EKF's)."""
 
     knots: np.ndarray
     step: int
@@ -270,6 +273,7 @@ class _Grid:
     gap_var: np.ndarray
     clip_var: np.ndarray
     stuck_var: np.ndarray
+    shock_var: np.ndarray
 
     @property
     def K(self):
@@ -281,7 +285,7 @@ class _Grid:
 
     @classmethod
     def of(cls, t, knots, step, bias_rw, bias_segment, gap_ang_acc, gyro=None, rails=None, sat_excess=0.5,
-           stuck=None, stuck_rate_std=1.0):
+           stuck=None, stuck_rate_std=1.0, shocks=None):
         K = len(knots)
         S = max(1, int(round((t[knots[-1]] - t[knots[0]]) / bias_segment))) if bias_rw > 0 else 1
         per = int(np.ceil((K - 1) / S))
@@ -294,9 +298,9 @@ class _Grid:
         gap_var = np.zeros(K - 1)
         np.add.at(gap_var, np.minimum(np.searchsorted(knots, gaps, side="right") - 1, K - 2),
                   [gap_rotation_std(float(step_dt[j]), dn, gap_ang_acc) ** 2 for j in gaps])
-        clip_var, stuck_var = np.zeros(K - 1), np.zeros(K - 1)
+        clip_var, stuck_var, shock_var = np.zeros(K - 1), np.zeros(K - 1), np.zeros(K - 1)
         clips = rails is not None and gyro is not None
-        if stuck is not None or clips:  # each sample's knot interval
+        if stuck is not None or clips or shocks is not None:  # each sample's knot interval
             iv = np.minimum(np.searchsorted(knots, np.arange(knots[0], knots[-1]), side="right") - 1, K - 2)
         if stuck is not None:
             for i in range(3):
@@ -311,8 +315,11 @@ class _Grid:
                     if np.isfinite(rail) and hit.any():
                         n = np.bincount(iv[hit], minlength=K - 1)
                         clip_var += (sat_excess * abs(rail - rest_level[i]) * n * dn) ** 2
+        if shocks is not None:
+            x = np.asarray(shocks, dtype=float)[knots[0]:knots[-1]]
+            shock_var = np.bincount(iv, weights=np.sum((x * dn) ** 2, axis=1), minlength=K - 1)
         return cls(knots, step, seg, np.array([mid[seg == j].mean() for j in range(S)]), gap_var, clip_var,
-                   stuck_var)
+                   stuck_var, shock_var)
 
 
 @dataclass
@@ -437,7 +444,7 @@ def _linearise(log, grid: _Grid, lin: _Lin, mag: _Mag, cfg: NoiseConfig, prior: 
     n_rest = int(np.count_nonzero(rest))
     rest_var = np.where(rest, n_rest * (cfg.rest_quant_std * dts) ** 2, 0.0)
     w_gyro = 1.0 / np.sqrt(cfg.gyro_noise**2 * dts + scale**2 * (grid.gap_var + grid.stuck_var) + rest_var
-                           + grid.clip_var)
+                           + grid.clip_var + grid.shock_var)
     gyro = np.hstack([A, qt.conjugate(pre.dq), pre.jac.reshape(-1, 36), np.broadcast_to(lin.D, (K - 1, 9)),
                       w_gyro[:, None]])
     # motion: the accelerometer's velocity increment and the Ornstein-Uhlenbeck velocity prior (the EKF's)
@@ -558,9 +565,11 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
     for name in ("smoother_acc_bias", "smoother_acc_matrix"):
         if getattr(cfg, name) not in ("estimate", "consider"):
             raise ValueError(f"unknown {name} {getattr(cfg, name)!r}; use 'estimate' or 'consider'")
+    shock_th = cfg.shock_rate * float(np.mean(np.abs(np.asarray(win.theta_lin, float)[[0, 4, 8]])))
     grid = _Grid.of(t, win.knots, win.step, cfg.bias_rw, opts.bias_segment, cfg.gap_ang_acc, gyro=log.gyro,
                     rails=opts.ekf.gyro_rails, sat_excess=cfg.sat_excess, stuck=stuck,
-                    stuck_rate_std=cfg.stuck_rate_std)
+                    stuck_rate_std=cfg.stuck_rate_std,
+                    shocks=shock_excursions(log.gyro, t, shock_th, 1.0 / log.rate))
     prior = win.prior
     theta = np.asarray(win.theta_lin, float)
     qbar = qt.normalize(win.knot_quat)

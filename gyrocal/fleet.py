@@ -39,9 +39,10 @@ SUMMARY_COLUMNS = (
     + ["cal_json", "att_csv", "reused", "wall_s"]
     # the gyro's own faults, samples (appended: columns keep their positions)
     + ["n_gyro_clipped", "n_gyro_stuck"]
+    + ["n_gyro_shock"]
 )
 _INT_COLUMNS = {"status", "n_samples", "n_acc", "n_acc_downweighted", "n_mag", "n_mag_rejected", "n_rest",
-                "n_gyro_clipped", "n_gyro_stuck"}
+                "n_gyro_clipped", "n_gyro_stuck", "n_gyro_shock"}
 _TEXT_COLUMNS = {"vehicle", "log_id", "log", "start", "message", "method", "unit", "cal_json", "att_csv"}
 MANIFEST = "manifest.jsonl"
 ATT_HEADER = "t,qw,qx,qy,qz"
@@ -225,7 +226,8 @@ def _fill_calibration(row, cal):
     row.update(method=g.get("method"), unit=g.get("unit"))
     for col, key in (("n_samples", "n_samples"), ("n_acc", "n_acc"), ("n_acc_downweighted", "n_acc_downweighted"),
                      ("n_mag", "n_mag"), ("n_mag_rejected", "n_mag_rejected"), ("n_rest", "n_rest"),
-                     ("n_gyro_clipped", "n_gyro_clipped"), ("n_gyro_stuck", "n_gyro_stuck")):
+                     ("n_gyro_clipped", "n_gyro_clipped"), ("n_gyro_stuck", "n_gyro_stuck"),
+                     ("n_gyro_shock", "n_gyro_shock")):
         if diag_.get(key) is not None:
             row[col] = int(diag_[key])
 

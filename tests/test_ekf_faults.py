@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from estimator import GyroCalEKF
+from estimator.core import shock_axis, shock_excursions
 from initcal import GyroCalibration, ImuLog
 from initcal import quaternion as qt
 from sim.consistency import MAG_REF, attitude_errors, step_through
@@ -145,15 +146,17 @@ SCENARIOS = {"clean": lambda f: f, "spikes": _spikes, "gyro_spikes": _gyro_spike
              "heading_jump": _heading_jump, "shaking": _shaking, "taps": _taps}
 
 #: bounds the filter meets (deg; dD: max |D - D_true| at the end); measured before/during/after/incl_after/dD:
-#: clean .40/.45/.58/.57/.0017, spikes .40/1.69/1.35/.78/.0017, gyro_spikes .40/25.2/11.9/6.9/.045,
+#: clean .40/.45/.58/.57/.0017, spikes .40/1.69/1.35/.78/.0017, gyro_spikes .40/10.9/.69/.63/.0013 (74
+#: samples out of line: NoiseConfig.shock_rate),
 #: stuck_axis .40/9.49/.67/.62/.0013 (recognised after 0.25 s: EKFOptions.gyro_stuck_time),
 #: dropped .40/7.38/.61/.61/.0012, the three magnetic .40/.48/.58/.57/.0017,
-#: heading_jump .40/59.8/.71/.61/.0022, shaking .40/1.88/.84/.68/.0093, taps .40/1.76/2.16/1.04/.0025
+#: heading_jump .40/60.0/.66/.64/.0017 (its one turning sample a shock too), shaking .40/1.88/.84/.68/.0093,
+#: taps .40/1.76/2.16/1.04/.0025
 _MAGNETIC = dict(before=1.0, during=1.0, after=1.0, incl_after=0.8, dD=0.005)
 GUARDS = {
     "clean": dict(before=1.0, during=1.0, after=1.0, incl_after=0.8, dD=0.005),
     "spikes": dict(before=1.0, during=2.5, after=2.0, incl_after=1.2, dD=0.01),
-    "gyro_spikes": dict(before=1.0, during=40.0, after=40.0, incl_after=16.0, dD=0.08),
+    "gyro_spikes": dict(before=1.0, during=15.0, after=1.0, incl_after=0.8, dD=0.005),
     "stuck_axis": dict(before=1.0, during=15.0, after=1.0, incl_after=0.8, dD=0.005),
     "dropped": dict(before=1.0, during=10.0, after=1.0, incl_after=0.8, dD=0.005),
     "magnet": _MAGNETIC, "weak_magnet": _MAGNETIC, "steel": _MAGNETIC,
@@ -170,9 +173,6 @@ NOT_MET = {
     "spikes": "15 s after: 1.35 deg against 0.88: the accelerometer's 30 m/s^2 spikes (the field's alone: 0.59, "
               "they are rejected); each is a 0.3 m/s velocity step, which the velocity prior takes for motion (the "
               "interval's NIS at most 10 for 3 dof, inside the gate) and which widens it as vigorous motion would",
-    "gyro_spikes": "15 s after: 11.9 deg (inclination 6.9); D ends 4.5 % off (14 sigma of its start); not "
-                   "taken for faults because real taps make such one-sample excursions: out and back by 4.7 "
-                   "rad/s on BROAD's tapping trial 25, 3.9 on 24 (at most 2.6 on its other trials)",
     "taps": "15 s after: 2.16 deg against 0.88 (inclination 1.04): the one-signed shocks' mean is taken as the "
             "accelerometer's bias (0.10 m/s^2 on z; with the zero-velocity update at the rest after, which pins "
             "it, 1.17 deg); these taps have no rebound: each adds 0.8 m/s that the trajectory never makes, a "
@@ -255,8 +255,8 @@ def test_step_agrees_with_run_on_the_fault(runs, name):
 def test_the_filter_sees_the_faults(runs):
     """The flags show what happened: nothing rejected on the clean flight; the magnetometer rejected while a
     magnet or a steel structure disturbs it (and used again after), the 200 uT spikes rejected with their
-    intervals, the field rejected while a spiking gyro corrupts the heading, a stuck axis recognised (and the
-    field used meanwhile), and the field used after a dropout."""
+    intervals, a spiking gyro's samples taken as shocks (so the field goes on correcting the heading), a stuck
+    axis recognised (and the field used meanwhile), and the field used after a dropout."""
     def frac(name, key, window):
         log, res = runs[name][:2]
         return _frac(res, key, _windows(log)[window])
@@ -269,7 +269,14 @@ def test_the_filter_sees_the_faults(runs):
     for name in ("magnet", "weak_magnet", "steel"):
         assert frac(name, "mag_used", 2) > 0.95, name
     assert 0.1 < frac("spikes", "mag_rejected", 1) < 0.5  # about one interval in four holds a spike
-    assert frac("gyro_spikes", "mag_rejected", 1) > 0.5
+    # each spike is a sample out of line with both neighbours (NoiseConfig.shock_rate): its rotation taken as
+    # unknown, so the field after it corrects the heading (measured none of the intervals rejected; 51 % and
+    # D 4.5 % off without the shock model)
+    assert runs["gyro_spikes"][4].n_updates["gyro_shock"] >= int((B - A) * RATE) // 37
+    assert frac("gyro_spikes", "mag_rejected", 1) < 0.1
+    for name in SCENARIOS:
+        if name not in ("gyro_spikes", "heading_jump"):
+            assert runs[name][4].n_updates["gyro_shock"] == 0, name
     # the stuck axis is recognised after gyro_stuck_time (0.25 s = 25 samples) and stays so while it lasts;
     # the field keeps the heading meanwhile
     assert runs["stuck_axis"][4].n_updates["gyro_stuck"] == int((B - A) * RATE) - 25
@@ -574,3 +581,30 @@ def test_the_stuck_mask_marks_the_whole_run():
     m = stuck_mask(g, stuck_samples(0.25, 100.0), np.full(3, -1e300), np.full(3, 1e300))
     assert not m[:, [0, 2]].any()
     np.testing.assert_array_equal(np.flatnonzero(m[:, 1]), np.arange(101, 200))
+
+
+def test_a_shock_is_a_sample_out_of_line_with_both_neighbours(runs):
+    """The EKF's shocks (found at the sample after, NoiseConfig.shock_rate) are the samples that
+    :func:`estimator.core.shock_excursions` (the smoother's view) marks: the same count on the spiking gyro, and
+    the excursion is the sample's distance from its neighbours' mean where that exceeds the threshold."""
+    log, ekf = runs["gyro_spikes"][0], runs["gyro_spikes"][4]
+    th = ekf.noise.shock_rate * float(np.mean(np.abs(np.diag(log.meta["true_calibration"].matrix))))
+    x = shock_excursions(log.gyro, log.t, th, 1.0 / RATE)
+    assert int(np.any(x != 0, axis=1).sum()) == ekf.n_updates["gyro_shock"] > 0
+    k = int(np.flatnonzero(np.any(x != 0, axis=1))[0])
+    d = log.gyro[k] - 0.5 * (log.gyro[k - 1] + log.gyro[k + 1])
+    np.testing.assert_allclose(x[k], np.where(np.abs(d) > th, d, 0.0))
+    assert shock_axis(0.0, 2.5, 0.0, 2.0) == 2.5 and shock_axis(0.0, 1.9, 0.0, 2.0) == 0.0
+    assert shock_axis(0.0, 9.0, 0.0, 0.0) == 0.0  # threshold 0: no test
+
+
+@pytest.mark.parametrize("name", ["02_undisturbed_slow_rotation_B_cut.hdf5",
+                                  "16_undisturbed_fast_translation_B_cut.hdf5", "25_disturbed_tapping_B_cut.hdf5",
+                                  "32_disturbed_attached_magnet_1cm_cut.hdf5"])
+def test_real_motion_is_no_shock(name):
+    """BROAD's cuts (slow rotation, fast translation up to 9 g, finger taps under 2 rad/s, a magnet): no sample
+    is a shock (their largest excursions 0.04-1.83 rad/s), so nothing of the log is given up."""
+    log = _broad(name)
+    res, ekf = _broad_run(log)
+    assert ekf.n_updates["gyro_shock"] == 0
+    assert not shock_excursions(log.gyro, log.t, ekf.noise.shock_rate, 1.0 / log.rate).any()

@@ -137,7 +137,7 @@ def _bad_states(good):
         (edit(lambda st: st.pop("P")), "state: missing key(s) P"),
         (edit(lambda st: (st.pop("q"), st.pop("b"))), "state: missing key(s) b, q"),
         (edit(lambda st: st.update(extra=1)), "state: unknown key(s) extra"),
-        (edit(lambda st: st.update(version=99)), "state: version 99 is not 14"),
+        (edit(lambda st: st.update(version=99)), "state: version 99 is not 15"),
         (edit(lambda st: st.update(D=[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])), "state['D']: 6 numbers, expected 9"),
         (edit(lambda st: st.update(P=np.eye(20).tolist())), "state['P']: 400 numbers, expected 1156"),
         (edit(lambda st: st.update(q="north")), "state['q']: not numbers"),

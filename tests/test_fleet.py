@@ -94,7 +94,7 @@ def test_every_good_log_is_refined_as_refine_does_and_the_bad_one_is_reported(fl
         assert att[0] == "t,qw,qx,qy,qz" and len(att) == int(DURATION * 100) + 2
         assert row["vehicle"] == name[:2] and float(row["duration_s"]) == pytest.approx(DURATION)
         assert int(row["n_acc"]) > 0 and row["n_mag"] != "" and row["std_ratio_b_x"] != ""
-        assert row["n_gyro_clipped"] == "0" and row["n_gyro_stuck"] == "0"
+        assert row["n_gyro_clipped"] == "0" and row["n_gyro_stuck"] == "0" and row["n_gyro_shock"] == "0"
         np.testing.assert_allclose([float(row[n]) for n in ("D_xx", "b_z", "sigma_D_xx", "sigma_b_z")],
                                    [ref["gyro"]["matrix"][0][0], ref["gyro"]["bias"][2],
                                     np.sqrt(ref["gyro"]["covariance"][0][0]), np.sqrt(ref["gyro"]["covariance"][11][11])],

@@ -267,6 +267,11 @@ def run(args):
               f"({ekf.n_updates['gyro_stuck']} samples, after {ekf.options.gyro_stuck_time} s of it: a stuck "
               f"channel): its rate was taken as unknown there, and those intervals do not change D or b",
               file=sys.stderr)
+    if ekf.n_updates["gyro_shock"] and not args.quiet:
+        print(f"gyrocal: note: {args.log}: {ekf.n_updates['gyro_shock']} gyro samples out of line with both "
+              f"neighbours by more than {noise.shock_rate:g} rad/s (shocks: taps, vibration, glitches): their "
+              f"rotation was taken as unknown by that much, and those intervals do not change D or b",
+              file=sys.stderr)
     cal = run.calibration
     start_std = start.std
     shrink = cal.std / start_std
