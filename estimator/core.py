@@ -1563,6 +1563,9 @@ def sample(s, p, u, acc, has_acc, mag, has_mag, dt, vel, has_vel):
     start-up window is complete: the caller levels the provisional frame, :func:`finish_startup`).
     """
     predict(s, p, u[0], u[1], u[2], dt)
+    # a field of exactly zero is no reading (a logger's placeholder for a magnetometer that did not answer)
+    if has_mag and mag[0] == 0.0 and mag[1] == 0.0 and mag[2] == 0.0:
+        has_mag = False
     accumulate(s, p, acc, has_acc, mag, has_mag, dt)
     if has_vel:
         aid_velocity(s, p, vel[0], vel[1], vel[2])

@@ -688,7 +688,8 @@ def _solve_window(win: WindowInput, opts: SolveOptions) -> WindowSolution:
                 # EKF takes the innovations' spread about their mean: at the smoother's optimum a persistent
                 # attitude error is fitted, not left in the residuals); without it the accelerometer's bias,
                 # estimated, took up fast translation (BROAD 15: 8 sigma)
-                n_w = max(1, int(round(cfg.motion_tau / np.median(np.diff(t[grid.knots])))))
+                # (a window shorter than motion_tau averages over all of it: "same" keeps the longer length)
+                n_w = min(max(1, int(round(cfg.motion_tau / np.median(np.diff(t[grid.knots]))))), len(s_o))
                 sm_ = np.convolve(s_o / 3.0, np.ones(n_w) / n_w, mode="same")
                 inl_o = np.minimum(inl_o, 1.0 / np.sqrt(np.clip(sm_, 1.0, 100.0)))
                 if cfg.acc_offset_hold > 0:

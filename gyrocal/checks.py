@@ -324,15 +324,17 @@ def _gravity_turn_ratio(log: ImuLog, block_s=0.2, min_turn_deg_s=3.0):
     return float(np.median(g[sel] / turn[sel])), int(sel.sum())
 
 
-def check_gyro_unit(log: ImuLog, given="rad/s"):
+def check_gyro_unit(log: ImuLog, given="rad/s", turn_ratio=True):
     """Raise :class:`InputError` if a gyro stored in rad/s was almost surely in another unit.
 
     ``given`` is the unit the user declared for the file's gyro columns (``"rad/s"`` or ``"deg/s"``); the log
     itself is in rad/s either way.  Logs in raw counts are not checked (their scale is unknown).  Three tests:
     a rate above :data:`MAX_PLAUSIBLE_RATE` even in the quietest tenth of the samples (raw counts read as
-    rad/s), a rate above it at the 99.5th percentile of |raw| (deg/s read as rad/s), and the ratio of the gyro
-    rate to the turn rate of the gravity direction (:func:`_gravity_turn_ratio`): above 15 means deg/s read as
-    rad/s, below 0.2 means rad/s read as deg/s.
+    rad/s), a rate above it at the 99.5th percentile of |raw| (deg/s read as rad/s), and, with
+    ``turn_ratio``, the ratio of the gyro rate to the turn rate of the gravity direction
+    (:func:`_gravity_turn_ratio`): above 15 means deg/s read as rad/s, below 0.2 means rad/s read as deg/s.
+    The ratio needs a specific force that turns with the body: a thrust-borne vehicle's does not (``refine``
+    takes it only where the user declared deg/s).
     """
     if log.units.get("gyro", "rad/s") != "rad/s" or given not in ("rad/s", "deg/s"):
         return
@@ -357,6 +359,8 @@ def check_gyro_unit(log: ImuLog, given="rad/s"):
             f"{src}: the gyro reads {shown} after converting deg/s to rad/s, beyond the range of any MEMS "
             "gyro: check the gyro unit (--gyro-unit) and the column mapping"
         )
+    if not turn_ratio:
+        return
     ratio, blocks = _gravity_turn_ratio(log)
     if not np.isfinite(ratio):
         return
@@ -641,9 +645,66 @@ def velocity_aid_frame(t, quat, acc, vel, gravity=9.80665, noise=0.1, horizontal
     return "; ".join(problems) or None
 
 
+#: s; a median step longer than this is no IMU's sampling: the time column is in ms, us or ns
+MAX_MEDIAN_STEP = 1.0
+
+
+def check_time_unit(log: ImuLog):
+    """Raise :class:`InputError` if the median time step is longer than :data:`MAX_MEDIAN_STEP` (the time
+    column was read as seconds but is in a smaller unit)."""
+    if len(log.t) < 2:
+        return
+    med = float(np.median(np.diff(log.t)))
+    if med > MAX_MEDIAN_STEP:
+        raise InputError(f"{log.meta.get('source', 'log')}: the median time step is {med:.4g} 's', slower than any "
+                         f"IMU samples: the time column is almost surely in ms, us or ns; pass --time-unit ms "
+                         f"(or us, ns)")
+
+
+def check_not_constant(log: ImuLog):
+    """Raise :class:`InputError` if the gyro or the accelerometer reads one value on every axis throughout
+    (a frozen sensor, or columns of constants): nothing can be filtered or calibrated from it."""
+    src = log.meta.get("source", "log")
+    for name, x in (("gyro", log.gyro), ("accelerometer", log.acc)):
+        x = np.asarray(x, dtype=float)
+        x = x[np.all(np.isfinite(x), axis=1)]
+        if len(x) > 1 and np.all(x == x[0]):
+            raise InputError(f"{src}: the {name} reads {x[0].tolist()} on every row: a frozen sensor or a column "
+                             f"of constants, not a recording of motion; check the sensor and the column mapping")
+
+
+def check_accelerometer_unit(log: ImuLog, gravity=9.80665):
+    """Raise :class:`InputError` if the accelerometer, read (and calibrated, if it was) in m/s^2, has a median
+    magnitude outside half to twice gravity: it is then in g, mg or counts, and the filter would take every
+    specific force for a fraction or a multiple of gravity."""
+    a = np.asarray(log.acc, dtype=float)
+    a = a[np.all(np.isfinite(a), axis=1)]
+    if not len(a):
+        return
+    med = float(np.median(np.linalg.norm(a, axis=1)))
+    if 0.5 * gravity <= med <= 2.0 * gravity:
+        return
+    hint = ("gravity in g: pass --acc-unit g" if 0.5 <= med <= 2.0 else
+            "gravity in mg: convert to m/s^2 (x 0.00980665)" if 500.0 <= med <= 2000.0 else
+            "raw counts, or m/s^2 read as g (--acc-unit): convert to m/s^2 or give an accelerometer calibration "
+            "(--acc-cal)" if med > 2.0 * gravity else "an accelerometer in a unit other than m/s^2")
+    raise InputError(f"{log.meta.get('source', 'log')}: the accelerometer's median magnitude is {med:.4g} m/s^2, "
+                     f"not gravity's {gravity:.2f}: this looks like {hint}")
+
+
+def check_refine_log(log: ImuLog, gyro_unit="rad/s"):
+    """The checks ``refine`` makes before filtering: the time unit, a frozen sensor, the gyro's unit (the
+    filter models saturation and stuck axes, which :func:`check_calibration_log` refuses)."""
+    check_time_unit(log)
+    check_not_constant(log)
+    check_gyro_unit(log, gyro_unit, turn_ratio=gyro_unit == "deg/s")
+
+
 def check_calibration_log(log: ImuLog, gyro_unit="rad/s"):
-    """All checks of this module, in order (saturation first: a clipped log can also look mis-scaled; a rail
-    repeats its value too, and is the clearer message)."""
+    """All checks of this module, in order (the time unit and a frozen sensor first; saturation next: a clipped
+    log can also look mis-scaled; a rail repeats its value too, and is the clearer message)."""
+    check_time_unit(log)
+    check_not_constant(log)
     check_saturation(log)
     check_stuck_axis(log)
     check_sample_and_hold(log)

@@ -59,6 +59,10 @@ def read_csv(path, columns=None, gyro_unit="rad/s", acc_unit="m/s^2", time_unit=
     # (_fast_lines); otherwise, or when that parse fails, row by row, which names the bad row and column
     lines = _fast_lines(text, delimiter)
     rows = None if lines is not None else _csv_rows(name, text, delimiter)
+    unknown = [k for k in (columns or {}) if k not in REQUIRED + MAG + VEL]
+    if unknown:
+        raise InputError(f"--columns: {', '.join(map(repr, unknown))} is not one of gyrocal's column names "
+                         f"({', '.join(REQUIRED + MAG + VEL)}); give them as name=file's column")
     by_index = bool(columns) and all(str(v).strip().isdigit() for v in columns.values())
     if by_index:
         # a headerless file mapped by column index (0-based): every row is data
@@ -93,7 +97,16 @@ def read_csv(path, columns=None, gyro_unit="rad/s", acc_unit="m/s^2", time_unit=
         use_mag = all(mapping[k] in header for k in MAG)
         use_vel = all(mapping[k] in header for k in VEL)
         wanted = list(REQUIRED) + (list(MAG) if use_mag else []) + (list(VEL) if use_vel else [])
+        dup = sorted({mapping[k] for k in wanted if header.count(mapping[k]) > 1})
+        if dup:
+            raise InputError(f"{name}: the header has {', '.join(map(repr, dup))} more than once: which one is "
+                             f"meant is not known; rename or drop the other")
         idx = {k: header.index(mapping[k]) for k in wanted}
+    used = list(idx.values())
+    twice = [k for k in wanted if used.count(idx[k]) > 1]
+    if twice:
+        raise InputError(f"--columns: {', '.join(twice)} would all be read from one column of the file; each of "
+                         f"gyrocal's columns needs its own")
     arr = None if lines is None else _fast_table(lines, delimiter, [idx[k] for k in wanted], first_row - 1)
     if arr is None:
         if rows is None:

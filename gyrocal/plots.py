@@ -110,7 +110,9 @@ def plot_timing(t, path, factor=1.5):
     ax[0].set_ylabel("dt [ms]")
     ax[0].legend(fontsize=8)
     ax[0].set_title(f"sampling: median dt {med:.3f} ms, min {dt.min():.3f}, max {dt.max():.3f} ms")
-    ax[1].hist(dt, bins=60, color="C0", log=True)
+    # steps equal to rounding (a short or perfectly regular log) leave no range for 60 bins
+    spread = float(np.ptp(dt)) if len(dt) else 0.0
+    ax[1].hist(dt, bins=60 if spread > 1e-9 * float(np.max(np.abs(dt), initial=0.0)) else 1, color="C0", log=True)
     ax[1].set_xlabel("dt [ms]")
     fig.tight_layout()
     return save(fig, path)

@@ -129,6 +129,14 @@ class GyroCalibration:
             self.covariance = np.array(self.covariance, dtype=float)
             if self.covariance.shape != (12, 12):
                 raise ValueError(f"covariance must be 12x12, got {self.covariance.shape}")
+            C = self.covariance
+            if not np.all(np.isfinite(C)):
+                raise ValueError("covariance must be finite (no NaN or inf)")
+            top = float(np.abs(C).max())
+            if np.abs(C - C.T).max() > 1e-6 * top:
+                raise ValueError("covariance must be symmetric")
+            if top > 0 and (np.diag(C).min() < 0 or np.linalg.eigvalsh(0.5 * (C + C.T)).min() < -1e-9 * top):
+                raise ValueError("covariance must be positive semi-definite (a variance cannot be negative)")
 
     # ----------------------------------------------------------------------------------------------
     @classmethod
@@ -211,11 +219,16 @@ class GyroCalibration:
         for key in ("matrix", "bias"):
             if key not in d:
                 raise ValueError(f"calibration is missing the key {key!r}")
+        order = d.get("parameter_order")
+        if order is not None and list(order) != list(PARAMETER_NAMES):
+            raise ValueError(f"parameter_order {list(order)} is not gyrocal's ({', '.join(PARAMETER_NAMES)}): the "
+                             f"covariance would be read in the wrong order; write it in that order")
+        unit = d.get("unit", "rad/s")
         return cls(
             d["matrix"],
             d["bias"],
             d.get("covariance"),
-            unit=d.get("unit", "rad/s"),
+            unit=unit,
             method=d.get("method", ""),
             diagnostics=dict(d.get("diagnostics") or {}),
         )

@@ -7,7 +7,7 @@ import sys
 from initcal.errors import InputError, UnobservableError
 
 from ..atomic import write_text
-from .common import add_log_options, read_accelerometer_section, read_log
+from .common import add_log_options, check_numbers, read_accelerometer_section, read_log
 
 # cli.build_parser imports this module for ``gyrocal --help`` (start-up time): numpy, scipy, matplotlib and the
 # modules that import them are imported inside the functions, not here.
@@ -51,6 +51,7 @@ def run(args):
     from ..figures import write_figures
     from ..summary import summary
 
+    check_numbers(args, positive=("nominal_scale", "max_matrix_std"))
     check_output_path(args.out, args.log)
     log = read_log(args)
     check_calibration_log(log, args.gyro_unit)

@@ -29,6 +29,25 @@ def add_log_options(p):
                         "log's time line, written with sample-and-hold); each sample keeps its first time stamp")
 
 
+def check_numbers(args, positive=(), non_negative=(), finite=()):
+    """Raise :class:`InputError` for a numeric option (``args`` attribute names, given as ``--name``) that is
+    not a finite number in its range: ``positive`` > 0, ``non_negative`` >= 0, ``finite`` any; an option left at
+    None (its default) is not checked.  ``--max-gap`` (every log reader's) is always positive."""
+    import math
+
+    for names, ok, what in ((("max_gap", *positive), lambda v: v > 0, "must be positive"),
+                            (non_negative, lambda v: v >= 0, "must be zero or more"),
+                            (finite, lambda v: True, "must be a finite number")):
+        for name in names:
+            v = getattr(args, name, None)
+            if v is None:
+                continue
+            if not math.isfinite(v):
+                raise InputError(f"--{name.replace('_', '-')} {v}: must be a finite number")
+            if not ok(v):
+                raise InputError(f"--{name.replace('_', '-')} {v}: {what}")
+
+
 def parse_columns(text):
     """'t=Time (s),gx=Gyro X' -> {'t': 'Time (s)', 'gx': 'Gyro X'}."""
     out = {}

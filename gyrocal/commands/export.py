@@ -111,6 +111,9 @@ def run(args):
         raise InputError(f"{args.cal}: not a gyrocal CAL.json ({exc})") from None
     payload, notes = export_text(cal, args.to, args.instance, not args.no_scales)
     if args.out:
+        from ..checks import check_output_path
+
+        check_output_path(args.out, args.cal)
         write_text(args.out, payload)
         notes.append(f"wrote {args.out}")
     else:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import os
 import sys
 
-from .common import add_log_options, print_warnings, read_log
+from .common import add_log_options, check_numbers, print_warnings, read_log
 
 #: rad/s, 1-sigma of a counts gyro's offset started from the log's median output (no rest at the start)
 NO_REST_BIAS_STD = 0.5
@@ -107,6 +107,8 @@ def add_arguments(p):
 
 
 def _parse_ref(text):
+    import math
+
     from initcal.errors import InputError
 
     try:
@@ -115,6 +117,8 @@ def _parse_ref(text):
         vals = []
     if len(vals) != 3:
         raise InputError(f"--mag-ref {text!r}: give three numbers N,E,D")
+    if not all(math.isfinite(v) for v in vals) or not any(vals):
+        raise InputError(f"--mag-ref {text!r}: the reference field must be finite and not zero")
     return vals
 
 
@@ -133,17 +137,16 @@ def run(args):
     from initcal.model import PARAMETER_NAMES, GyroCalibration
 
     from ..atomic import write_text
-    from ..checks import check_output_path, saturation_rails
+    from ..checks import check_accelerometer_unit, check_output_path, check_refine_log, saturation_rails
 
     marks.append((time.perf_counter(), time.process_time()))  # imports
     for path in filter(None, (args.out, args.attitude_out)):
         check_output_path(path, args.log, *([args.init] if args.init else []))
     if args.attitude_out and os.path.abspath(args.attitude_out) == os.path.abspath(args.out):
         raise InputError(f"--attitude-out {args.attitude_out}: is also --out")
-    if args.update_rate <= 0:
-        raise InputError(f"--update-rate {args.update_rate}: must be positive")
-    if args.nominal_scale is not None and not args.nominal_scale > 0:
-        raise InputError(f"--nominal-scale {args.nominal_scale}: must be positive")
+    check_numbers(args, positive=("update_rate", "nominal_scale", "gyro_noise", "acc_noise", "mag_noise", "vel_std",
+                                  "vel_tau", "knot_interval"),
+                  non_negative=("bias_rw", "matrix_rw"), finite=("declination", "vel_aid_delay"))
     if args.passes is not None and args.passes < 1:
         raise InputError(f"--passes {args.passes}: must be at least 1")
     init = None
@@ -155,24 +158,30 @@ def run(args):
         except (ValueError, KeyError, TypeError) as exc:
             raise InputError(f"--init {args.init}: not a calibration file: {exc}") from None
     log = read_log(args)
+    # a log refused is refused with its reason alone, without the warnings of a log that is used
+    log.validate(getattr(args, "max_gap", None), source=args.log)
+    check_refine_log(log, args.gyro_unit)
+    acc_cal, acc_note = _accelerometer_calibration(args)
+    raw_log = log
+    if acc_cal is not None:
+        log = acc_cal.apply(log)
+    check_accelerometer_unit(log)
     if not args.quiet:
-        print_warnings(log)
+        print_warnings(raw_log)
         for name in _RETIRED:
             if getattr(args, name, None) is not None:
                 print(f"gyrocal: warning: --{name.replace('_', '-')} is retired and has no effect: the velocity "
                       f"model (--profile, --vel-std, --vel-tau) and the magnetic disturbance detection replace it",
                       file=sys.stderr)
-    log.validate(getattr(args, "max_gap", None), source=args.log)
-    acc_cal, acc_note = _accelerometer_calibration(args)
-    if acc_cal is not None:
-        log = acc_cal.apply(log)
-        if not args.quiet:
+        if acc_cal is not None:
             print(acc_note)
     marks.append((time.perf_counter(), time.process_time()))  # read
     if not np.any(np.all(np.isfinite(log.acc), axis=1)):
         raise UnobservableError(f"{args.log}: no accelerometer data: nothing constrains the attitude or the "
                                 f"calibration", parameters=[], reasons=["no accelerometer data"])
     unit = log.units.get("gyro", "rad/s")
+    if init is not None:
+        _check_init(args.init, init, log)
     delay = getattr(args, "vel_aid_delay", 0.0) or 0.0
     if delay and log.has_vel:
         log = _delay_aid(log, delay)
@@ -244,6 +253,11 @@ def run(args):
                   + ("a datasheet's tolerance (estimator.config.NOMINAL_SCALE_STD)" if datasheet else
                      "the MEMS factory prior (estimator.factory_prior)"), file=sys.stderr)
     start = init
+    if log.mag is not None and not np.any(np.asarray(log.mag)[np.all(np.isfinite(log.mag), axis=1)]):
+        if not args.quiet:
+            print(f"gyrocal: note: {args.log}: the magnetometer reads zero (or nothing) on every row: it is not used",
+                  file=sys.stderr)
+        log = dataclasses.replace(log, mag=None)
     log, mag_lag = _magnetometer_delay(args, log, start)
     mag = log.mag if args.mag != "off" else None
     rails, clipped = saturation_rails(log)
@@ -508,6 +522,38 @@ def _check_aid_lag(args, log, res, ekf, cal, delay):
 #: log, 0.97-1.01 on simulated hand-held flights, 0.01 on simulated multicopter flights (a real one's rotor drag
 #: tilts its specific force a little); a hand-held log taken for a vehicle's would be the costlier mistake
 _THRUST_RATIO, _THRUST_BLOCKS = 0.3, 10
+
+
+def _check_init(path, init, log):
+    """Raise :class:`InputError` when ``--init``'s calibration cannot start this log's filter: a unit other than
+    the log's gyro unit, a covariance that is not positive definite (refine needs the start's uncertainty), or
+    a bias outside anything the log's gyro reads."""
+    import numpy as np
+
+    from initcal.errors import InputError
+
+    unit = log.units.get("gyro", "rad/s")
+    if init.unit != unit:
+        raise InputError(f"--init {path}: its calibration is of a gyro in {init.unit}, the log's gyro is read in "
+                         f"{unit} (--gyro-unit): give a calibration of this gyro in that unit")
+    if init.covariance is not None:
+        try:
+            np.linalg.cholesky(0.5 * (init.covariance + init.covariance.T))
+        except np.linalg.LinAlgError:
+            raise InputError(f"--init {path}: its covariance is not positive definite (some parameter has no "
+                             f"uncertainty, or the entries contradict each other): refine needs the start's "
+                             f"uncertainty; give \"covariance\": null to start from the prior its unit implies") from None
+    g = np.asarray(log.gyro, dtype=float)
+    g = g[np.all(np.isfinite(g), axis=1)]
+    if len(g):
+        scale = float(np.mean(np.abs(np.diag(init.matrix))))
+        mid = np.median(g, axis=0)
+        reach = 100.0 * scale + 10.0 * np.max(np.abs(g - mid), axis=0)
+        far = np.abs(init.bias - mid) > reach
+        if far.any():
+            i = int(np.argmax(far))
+            raise InputError(f"--init {path}: its bias {init.bias[i]:.6g} {unit} on {'xyz'[i]} is far outside anything "
+                             f"the log's gyro reads (median {mid[i]:.6g}): not an offset of this gyro")
 
 
 def _auto_profile(args, log, init):

@@ -23,7 +23,7 @@ import os
 from initcal.errors import GyrocalError, InputError
 
 from ..atomic import write_text
-from .common import add_log_options, read_log
+from .common import add_log_options, check_numbers, read_log
 
 # cli.build_parser imports this module for ``gyrocal --help`` (start-up time): numpy, scipy, matplotlib and the
 # modules that import them are imported inside the functions, not here.
@@ -45,6 +45,7 @@ def run(args):
     from ..figures import prediction_table, write_figures
     from ..summary import summary_text
 
+    check_numbers(args, positive=("nominal_scale",))
     log = read_log(args)  # its warnings go into the summary
     cal, acc_section = None, None
     if args.cal:
