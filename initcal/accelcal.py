@@ -131,6 +131,13 @@ class AccelCalibration:
         for key in ("T", "K", "B"):
             if key not in d:
                 raise ValueError(f"accelerometer calibration is missing the key {key!r}")
+        T, K, B = (np.asarray(d[k], dtype=float) for k in ("T", "K", "B"))
+        if T.shape != (3, 3) or K.shape != (3,) or B.shape != (3,):
+            raise ValueError("accelerometer calibration: T must be 3x3, K and B 3 numbers each")
+        if not (np.all(np.isfinite(T)) and np.all(np.isfinite(K)) and np.all(np.isfinite(B))):
+            raise ValueError("accelerometer calibration: T, K and B must be finite")
+        if np.any(K == 0) or abs(np.linalg.det(T)) < 1e-9:
+            raise ValueError("accelerometer calibration: K has a zero or T is singular: it maps no reading to m/s^2")
         return cls(d["T"], d["K"], d["B"], float(d.get("g", G)), d.get("covariance"), d.get("unit", "counts"),
                    dict(d.get("diagnostics") or {}))
 

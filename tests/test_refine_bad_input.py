@@ -114,3 +114,19 @@ def test_a_magnetometer_that_reads_zero_is_not_used(flight, tmp_path, capsys):
     assert cli.main(["refine", str(none), "--out", str(tmp_path / "b.json"), "--quiet"]) == 0
     a, b = (GyroCalibration.load(tmp_path / n) for n in ("a.json", "b.json"))
     np.testing.assert_allclose(a.vector, b.vector, rtol=0, atol=1e-12)
+
+
+def test_report_refuses_a_calibration_of_another_unit(flight, tmp_path, capsys):
+    path, cal = tmp_path / "log.csv", tmp_path / "counts.json"
+    write_csv(flight, path)
+    cal.write_text(_init(unit="counts", matrix=(np.eye(3) * 30.0).tolist()))
+    assert cli.main(["report", str(path), "--cal", str(cal), "--out", str(tmp_path / "rep")]) == 2
+    assert "its calibration is of a gyro in counts, the log's gyro is read in rad/s" in capsys.readouterr().err
+    assert not (tmp_path / "rep").exists()
+
+
+def test_magnetometer_options_without_a_magnetometer_are_said_to_do_nothing(flight, tmp_path, capsys):
+    path = tmp_path / "log.csv"
+    write_csv(_edit(flight, mag=None), path)
+    assert cli.main(["refine", str(path), "--out", str(tmp_path / "c.json"), "--mag", "field"]) == 0
+    assert "the log has no magnetometer (mx,my,mz): --mag field has no effect" in capsys.readouterr().err

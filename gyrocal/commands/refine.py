@@ -260,6 +260,10 @@ def run(args):
         log = dataclasses.replace(log, mag=None)
     log, mag_lag = _magnetometer_delay(args, log, start)
     mag = log.mag if args.mag != "off" else None
+    given = [o for o, v in (("--mag field", args.mag == "field"), ("--mag-ref", args.mag_ref)) if v]
+    if log.mag is None and given and not args.quiet:
+        print(f"gyrocal: note: {args.log}: the log has no magnetometer (mx,my,mz): {' and '.join(given)} "
+              f"{'have' if len(given) > 1 else 'has'} no effect", file=sys.stderr)
     rails, clipped = saturation_rails(log)
     if clipped and not args.quiet:
         print(f"gyrocal: note: {args.log}: " + "; ".join(clipped) + ": the rotation beyond the range is taken as "
