@@ -21,6 +21,13 @@ accelerometer's horizontal axes read nothing of either).
 
     python bench/broad_tilt_coupling.py [--trials 10,11,12,14,25,27,02] [--data DIR ...] [--jobs 2]
                                         [--out bench/results/broad_tilt_coupling.txt]
+
+With ``--bands`` (no estimator; default output ``broad_tilt_coupling_bands.txt``) it says where the coupling
+lives: the optical horizontal acceleration and tilt band-passed to each of 0.02-0.1, 0.1-0.3, 0.3-1 and 1-2 Hz
+(2nd-order Butterworth, forward and back), the least-squares coefficient of each horizontal world axis on the
+tilt's two components in that band (the largest), the tilt's and the velocity's RMS there, and the RMS the
+hand-held velocity prior (``NoiseConfig``'s Ornstein-Uhlenbeck ``vel_std``, ``vel_tau``) gives a velocity in
+that band.
 """
 from __future__ import annotations
 
@@ -63,6 +70,61 @@ def tilt_fit(rot, acc, rate):
         coef += list(c[:2])
     share = 1.0 - np.sum((acc[:, :2] - fit[:, :2]) ** 2) / np.sum((acc[:, :2] - acc[:, :2].mean(0)) ** 2)
     return fit, float(share), float(max(coef, key=abs))
+
+
+BANDS = ((0.02, 0.1), (0.1, 0.3), (0.3, 1.0), (1.0, 2.0))
+
+
+def _bandpass(x, band, rate):
+    from scipy.signal import butter, sosfiltfilt
+
+    return sosfiltfilt(butter(2, [band[0], band[1]], btype="band", fs=rate, output="sos"), x, axis=0)
+
+
+def prior_velocity_rms(band, vel_std, vel_tau):
+    """m/s: the RMS of the Ornstein-Uhlenbeck velocity (stationary std ``vel_std``, correlation time ``vel_tau``)
+    within ``band`` (Hz): its spectrum 2 s^2 tau / (1 + (2 pi f tau)^2) integrated over the band."""
+    w = 2 * np.pi * np.asarray(band, dtype=float) * vel_tau
+    return float(vel_std * np.sqrt((2 / np.pi) * (np.arctan(w[1]) - np.arctan(w[0]))))
+
+
+def band_coupling(path):
+    """One trial's row per band: (band, largest coefficient m/s^2 per rad, tilt RMS rad, velocity RMS m/s) over
+    its movement."""
+    rate, rot, _, acc, movement = optical(path)
+    z = rot.apply([0.0, 0.0, 1.0])[:, :2]
+    vel = np.cumsum(acc[:, :2], axis=0) / rate
+    idx = np.flatnonzero(movement)
+    sel = slice(idx[0], idx[-1] + 1)
+    rows = []
+    for band in BANDS:
+        tb, ab, vb = (_bandpass(x, band, rate)[sel] for x in (z, acc[:, :2], vel))
+        coef = [np.linalg.lstsq(tb, ab[:, j], rcond=None)[0] for j in range(2)]
+        big = float(max(np.concatenate(coef), key=abs))
+        rows.append((band, big, float(np.sqrt(np.mean(np.sum(tb**2, axis=1)))),
+                     float(np.sqrt(np.mean(np.sum(vb**2, axis=1)) / 2))))
+    return rows
+
+
+def bands_report(files, want, out, note):
+    from estimator import NoiseConfig
+
+    n = NoiseConfig()
+    header = ["Where the tilt coupling lives: BROAD's optical horizontal acceleration against its tilt (the body z "
+              "axis's horizontal components), band-passed; " + code_version() + (f"; {note}" if note else ""),
+              "coef: the largest least-squares coefficient, m/s^2 per rad (9.81: a tray); tilt rad and velocity m/s "
+              f"RMS in the band; prior: the hand-held velocity prior's RMS there (vel_std {n.vel_std} m/s, vel_tau "
+              f"{n.vel_tau} s)", ""]
+
+    def compute():
+        lines = [f"{'trial':5s} " + "  ".join(f"{f'{a:g}-{b:g} Hz: coef tilt vel prior':^36s}" for a, b in BANDS)]
+        for t in want:
+            cells = [f"{c:+6.1f} {tr:5.3f} {v:5.3f} {prior_velocity_rms(b, n.vel_std, n.vel_tau):5.3f}"
+                     for b, c, tr, v in band_coupling(files[t])]
+            lines.append(f"{t:5s} " + "  ".join(f"{c:36s}" for c in cells))
+        return lines
+
+    report(header, compute, out)
 
 
 def synthetic_log(rot, w_opt, acc, rate, seed):
@@ -110,6 +172,7 @@ def main():
     ap.add_argument("--trials", default="10,11,12,14,25,27,02", help="comma-separated BROAD trials (default the "
                     "slow ones, 10, 11, 12, 14, 25, 27, and the slow rotation 02)")
     ap.add_argument("--data", action="append", default=[], help="another folder of BROAD trials (repeatable)")
+    ap.add_argument("--bands", action="store_true", help="where the coupling lives, by frequency band (no estimator)")
     add_common_options(ap, os.path.join(RESULTS, "broad_tilt_coupling.txt"))
     args = ap.parse_args()
     files = {os.path.basename(f)[:2]: f for f in trial_files([DATA, *args.data])}
@@ -117,6 +180,10 @@ def main():
     missing = [t for t in want if t not in files]
     if missing:
         raise SystemExit(f"broad_tilt_coupling: no file for trial(s) {', '.join(missing)} (pass --data DIR)")
+    if args.bands:
+        out = (os.path.join(RESULTS, "broad_tilt_coupling_bands.txt")
+               if args.out == os.path.join(RESULTS, "broad_tilt_coupling.txt") else args.out)
+        return bands_report(files, want, out, args.note)
     jobs = [(files[t], files[want[(i + 1) % len(want)]], args.extra_args) for i, t in enumerate(want)]
     header = ["BROAD's optical truth made into exact sensors, linear acceleration varied; `gyrocal refine --init` "
               "from the truth with a 5 % prior, no magnetometer; " + code_version()
