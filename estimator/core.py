@@ -500,22 +500,23 @@ def predict(s, p, u0, u1, u2, dt):
         # unknown along its excursion and by as much (at most the error state's linear range, 0.5 rad), and the
         # interval changes neither D nor b
         if s[O_shock_held] >= 2.0 and dt <= 1.5 * p[P_nominal_dt]:
-            hit = False
-            x = np.zeros(3)
-            for i in range(3):
-                before, prev = s[O_shock_prev + i], s[O_shock_prev + 3 + i]
-                if shock_axis(before, prev, u[i], p[P_shock_raw]) != 0.0:
-                    hit = True
-                x[i] = prev - 0.5 * (before + u[i])
-            if hit:
-                r = A @ x
-                nr = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+            sp = s[O_shock_prev:O_shock_prev + 6]
+            th = p[P_shock_raw]
+            if (shock_axis(sp[0], sp[3], u0, th) != 0.0 or shock_axis(sp[1], sp[4], u1, th) != 0.0
+                    or shock_axis(sp[2], sp[5], u2, th) != 0.0):
+                x0 = sp[3] - 0.5 * (sp[0] + u0)
+                x1 = sp[4] - 0.5 * (sp[1] + u1)
+                x2 = sp[5] - 0.5 * (sp[2] + u2)
+                r0 = A[0, 0] * x0 + A[0, 1] * x1 + A[0, 2] * x2
+                r1 = A[1, 0] * x0 + A[1, 1] * x1 + A[1, 2] * x2
+                r2 = A[2, 0] * x0 + A[2, 1] * x1 + A[2, 2] * x2
+                nr = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
                 if nr > 0.5:
-                    r *= 0.5 / nr
+                    r0, r1, r2 = r0 * 0.5 / nr, r1 * 0.5 / nr, r2 * 0.5 / nr
+                r = (r0, r1, r2)
                 for a in range(3):
                     for c in range(3):
                         Qa[a * 3 + c] += r[a] * r[c]
-            if hit:
                 s[O_sat_n] += 1.0
                 s[O_n_gyro_shock] += 1.0
         # a gap in the samples: the rate over it is held, and the rotation it hides is uncertain in every
