@@ -567,3 +567,24 @@ def test_rest_detector_twin_agrees_with_the_filter_kernel():
     for i in np.flatnonzero(kernel != twin):
         assert np.min(np.abs(edges - i)) <= 1, (i, edges)
     assert np.sum(kernel != twin) <= len(edges)
+
+
+def test_shocked_samples_widen_their_knot_intervals_gyro_term():
+    """The smoother's view of a gyro shock (the EKF's rule, estimator.core.shock_excursions): each shocked
+    sample's excursion times the sample step, squared and summed over its knot interval, goes into that interval's
+    gyro variance (``_Grid.shock_var``, output unit s)^2; intervals without one get none."""
+    from estimator.core import shock_excursions
+    from estimator.smoother import _Grid
+
+    rate, n = 100.0, 101
+    t = np.arange(n) / rate
+    gyro = np.zeros((n, 3))
+    gyro[35] = [3.0, 0.0, -2.5]  # out and back: a shock on x and z
+    gyro[70, 1] = 1.0  # below the threshold: motion
+    shocks = shock_excursions(gyro, t, 2.0, 1.0 / rate)
+    assert np.flatnonzero(np.any(shocks != 0, axis=1)).tolist() == [35]
+    knots = np.arange(0, n, 10)
+    grid = _Grid.of(t, knots, 10, 0.0, 1.0, 10.0, gyro=gyro, shocks=shocks)
+    expect = np.zeros(len(knots) - 1)
+    expect[3] = (3.0**2 + 2.5**2) * (1.0 / rate) ** 2
+    np.testing.assert_allclose(grid.shock_var, expect, rtol=1e-12, atol=0)
