@@ -37,6 +37,8 @@ from initcal.errors import InputError
 from initcal.imulog import ImuLog
 from initcal.segmentation import detect_rest
 
+from .readers.units import MAX_MEDIAN_STEP
+
 #: Largest plausible MEMS gyro rate, rad/s (2000 deg/s is the top full-scale range of common parts).
 MAX_PLAUSIBLE_RATE = 35.0
 #: deg -> rad
@@ -645,10 +647,6 @@ def velocity_aid_frame(t, quat, acc, vel, gravity=9.80665, noise=0.1, horizontal
     return "; ".join(problems) or None
 
 
-#: s; a median step longer than this is no IMU's sampling: the time column is in ms, us or ns
-MAX_MEDIAN_STEP = 1.0
-
-
 def check_time_unit(log: ImuLog):
     """Raise :class:`InputError` if the median time step is longer than :data:`MAX_MEDIAN_STEP` (the time
     column was read as seconds but is in a smaller unit)."""
@@ -690,6 +688,15 @@ def check_accelerometer_unit(log: ImuLog, gravity=9.80665):
             "(--acc-cal)" if med > 2.0 * gravity else "an accelerometer in a unit other than m/s^2")
     raise InputError(f"{log.meta.get('source', 'log')}: the accelerometer's median magnitude is {med:.4g} m/s^2, "
                      f"not gravity's {gravity:.2f}: this looks like {hint}")
+
+
+def check_calibration_unit(option, path, cal, log: ImuLog):
+    """Raise :class:`InputError` if the calibration ``cal`` given by ``option`` (``--init``, ``--cal``) from
+    ``path`` is of a gyro in another unit than the log's gyro is read in."""
+    unit = log.units.get("gyro", "rad/s")
+    if cal.unit != unit:
+        raise InputError(f"{option} {path}: its calibration is of a gyro in {cal.unit}, the log's gyro is read in "
+                         f"{unit} (--gyro-unit): give a calibration of this gyro in that unit")
 
 
 def check_refine_log(log: ImuLog, gyro_unit="rad/s"):

@@ -223,12 +223,11 @@ class GyroCalibration:
         if order is not None and list(order) != list(PARAMETER_NAMES):
             raise ValueError(f"parameter_order {list(order)} is not gyrocal's ({', '.join(PARAMETER_NAMES)}): the "
                              f"covariance would be read in the wrong order; write it in that order")
-        unit = d.get("unit", "rad/s")
         return cls(
             d["matrix"],
             d["bias"],
             d.get("covariance"),
-            unit=unit,
+            unit=d.get("unit", "rad/s"),
             method=d.get("method", ""),
             diagnostics=dict(d.get("diagnostics") or {}),
         )

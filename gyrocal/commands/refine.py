@@ -536,10 +536,10 @@ def _check_init(path, init, log):
 
     from initcal.errors import InputError
 
-    unit = log.units.get("gyro", "rad/s")
-    if init.unit != unit:
-        raise InputError(f"--init {path}: its calibration is of a gyro in {init.unit}, the log's gyro is read in "
-                         f"{unit} (--gyro-unit): give a calibration of this gyro in that unit")
+    from ..checks import check_calibration_unit
+
+    check_calibration_unit("--init", path, init, log)
+    unit = init.unit
     if init.covariance is not None:
         try:
             np.linalg.cholesky(0.5 * (init.covariance + init.covariance.T))

@@ -55,10 +55,9 @@ def run(args):
                 acc_section = json.load(fh).get("accelerometer")
         except (OSError, ValueError) as exc:
             raise InputError(f"{args.cal}: not a usable CAL.json ({exc})") from None
-        unit = log.units.get("gyro", "rad/s")
-        if cal.unit != unit:
-            raise InputError(f"--cal {args.cal}: its calibration is of a gyro in {cal.unit}, the log's gyro is read "
-                             f"in {unit} (--gyro-unit): give a calibration of this gyro in that unit")
+        from ..checks import check_calibration_unit
+
+        check_calibration_unit("--cal", args.cal, cal, log)
     out = args.out or os.path.splitext(os.path.basename(args.log))[0] + "_report"
     nominal = args.nominal_scale or log.meta.get("nominal_scale") or 1.0
     log, acc_note = accelerometer_in_si(log, acc_section)

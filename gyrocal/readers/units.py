@@ -19,6 +19,8 @@ from initcal.units import DEG, G
 
 #: Peak rate (rad/s) above which a gyro read as rad/s is more likely deg/s: 20 rad/s = 1146 deg/s.
 MAX_PLAUSIBLE_RATE = 20.0
+#: s; a median time step longer than this is no IMU's sampling: the time column is in ms, us or ns
+MAX_MEDIAN_STEP = 1.0
 #: |gyro| at rest (rad/s) above which a bias is implausible for a MEMS gyro read as rad/s (about 57 deg/s).
 MAX_PLAUSIBLE_BIAS = 1.0
 
@@ -112,7 +114,7 @@ def check_timing(t, source="log"):
     if info["jitter"] > 0.05:
         warn.append(f"{source}: irregular sampling: dt varies from {1e3 * dt.min():.2f} to {1e3 * dt.max():.2f} "
                     f"ms (std {100 * info['jitter']:.0f} % of the median, gaps excluded); the real dt is used throughout")
-    if med > 1.0:
+    if med > MAX_MEDIAN_STEP:
         warn.append(f"{source}: median time step is {med:.3g} 's': the time column is probably in ms or us; "
                     "pass --time-unit ms (or us)")
     return info, warn
